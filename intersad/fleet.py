@@ -4,9 +4,9 @@ Every system is the body's spec, edited by its defect (if any) and by manufactur
 asked), compiled once; identical systems share one ``MjModel``. Two backends sit behind the same
 interface and start from the same states:
 
-- "fast" (default): all probed systems advance natively in threads with ``mujoco.rollout``, one
-  call per control step (nstep = frame skip, closed loop), and observations and rewards are
-  computed in batch from the returned state and ``sensordata``.
+- "fast" (default): all probed systems advance natively in threads in one persistent
+  ``mujoco.batch.Batch``, one call per control step (nstep = frame skip, closed loop), and
+  observations and rewards are computed in batch from the returned state and ``sensordata``.
 - "reference": one dm_control ``control.Environment`` per system running the suite task's own
   observation and reward, each wrapped by TorchRL's ``DMControlWrapper``, inside a ``SerialEnv``.
 
@@ -25,7 +25,7 @@ from typing import Sequence
 import mujoco
 import numpy as np
 import torch
-from mujoco import rollout as mj_rollout
+from mujoco.batch import Batch, SimulationError
 from tensordict import TensorDict
 
 from intersad import keys
@@ -83,7 +83,8 @@ class FleetEnv(SystemsEnv):
         control_timestep: seconds per action (a multiple of the body's physics step); default the
             body's ``frame_skip``.
         backend: "fast" or "reference".
-        nthread: threads of the fast backend (default: the CPUs this process may use).
+        nthread: threads of the fast backend (default: the CPUs this process may use). It keeps one
+            ``MjData`` per probing slot, ~0.2 MB each (a 1000-system fleet: ~210 MB).
         system_ids: each system's index in the whole fleet (for shards; default ``arange(N)``).
         tolerance_seed: seeds the tolerance spread (default ``seed``), so shards rebuild the same systems.
     """
@@ -187,7 +188,7 @@ class FleetEnv(SystemsEnv):
                 name = defect.name if defect else "tolerance"
                 raise DefectError(
                     f"defect {name!r} on {body.name} systems {where} changes the model's size signature "
-                    f"{', '.join(f'{k} {a} -> {b}' for k, (a, b) in changed.items())}: mujoco.rollout steps only "
+                    f"{', '.join(f'{k} {a} -> {b}' for k, (a, b) in changed.items())}: the fast backend batches only "
                     f"models of identical sizes; edit parameters, do not add or remove elements")
             return model
 
@@ -232,7 +233,8 @@ class FleetEnv(SystemsEnv):
 
     def _step_systems(self, action: torch.Tensor):
         obs, reward, unstable = self._sim.step(action.detach().cpu().numpy().astype(np.float64))
-        return torch.from_numpy(obs), torch.from_numpy(reward), torch.from_numpy(unstable)
+        # cast in numpy: a torch op costs ~10x more than numpy's right after a physics step
+        return torch.from_numpy(obs.astype(np.float32)), torch.from_numpy(reward.astype(np.float32)), torch.from_numpy(unstable)
 
     def _initial_states(self, systems: np.ndarray) -> np.ndarray:
         if self.reset_mode == "paper":
@@ -281,97 +283,97 @@ class FleetEnv(SystemsEnv):
 
 
 # ---------------------------------------------------------------------------- fast backend
-_D = mujoco.mjtDisableBit
-# Position/velocity-stage sensors that read contacts or constraint rows.
-_CONSTRAINT_SENSORS = {int(getattr(mujoco.mjtSensor, f"mjSENS_{t}")) for t in
-                       ("CONTACT", "JOINTLIMITPOS", "JOINTLIMITVEL", "TENDONLIMITPOS", "TENDONLIMITVEL")}
-
-
-def _reads_constraints(model: mujoco.MjModel) -> bool:
-    return any(int(model.sensor_type[i]) in _CONSTRAINT_SENSORS and model.sensor_needstage[i] != mujoco.mjtStage.mjSTAGE_ACC
-               for i in range(model.nsensor))
-
-
-def _readout_models(models, disable: int) -> list[mujoco.MjModel]:
-    """Per model, a copy with ``disable`` flags set, for a pass whose sensordata is kept and whose state is not."""
+def _models_without_actuation(models) -> list[mujoco.MjModel]:
+    """Per model, a copy with actuation disabled: dm_control's after-reset forward runs that way."""
     copies = {}
     for m in models:
         if id(m) not in copies:
             copies[id(m)] = copy.copy(m)
-            copies[id(m)].opt.disableflags |= int(disable)
+            copies[id(m)].opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_ACTUATION)
     return [copies[id(m)] for m in models]
 
 
+def _state_columns(model: mujoco.MjModel, spec: int, within: int = int(mujoco.mjtState.mjSTATE_INTEGRATION)) -> np.ndarray:
+    """Columns of the ``spec`` components inside a ``within`` state vector (components sit in bit order)."""
+    cols, at = [], 0
+    for bit in (1 << k for k in range(within.bit_length())):
+        if within & bit:
+            n = mujoco.mj_stateSize(model, bit)
+            if spec & bit:
+                cols.extend(range(at, at + n))
+            at += n
+    return np.asarray(cols, dtype=np.intp)
+
+
 class _FastBackend:
-    """All probed systems stepped natively by ``mujoco.rollout``; task computed in batch."""
+    """All probed systems in one persistent ``mujoco.batch.Batch``; task computed in batch.
+
+    Each slot keeps its own ``MjData``, as each dm_control ``Environment`` does, and a step ends by
+    computing the position/velocity stages at the state reached (``stage=mjSTAGE_VEL``): what
+    dm_control's step does after its substeps, and what the next step starts from, so the sensors
+    read at the reached state cost no extra pass.
+    """
 
     def __init__(self, body: Body, layout: Layout, models, frame_skip: int, num_probe: int, nthread: int):
         self.body, self.layout, self.models, self.frame_skip = body, layout, models, frame_skip
-        # MuJoCo computes sensors before integrating, so a step's sensordata belongs to the state it
-        # started from: the readout at a reached state comes from one more step whose state is
-        # thrown away. At reset that pass is dm_control's after_reset forward (actuation off); after
-        # a step only its position/velocity sensors are kept, so it skips what none of them reads.
-        self.models_reset = _readout_models(models, _D.mjDSBL_ACTUATION)
-        readout_off = _D.mjDSBL_ACTUATION | _D.mjDSBL_EULERDAMP | _D.mjDSBL_SPRING | _D.mjDSBL_DAMPER | _D.mjDSBL_GRAVITY
-        if not _reads_constraints(models[0]):
-            readout_off |= _D.mjDSBL_CONSTRAINT  # collision and solver: half of a step's cost
-        self.models0 = _readout_models(models, readout_off)
-        self.rollout = mj_rollout.Rollout(nthread=nthread)
-        self.datas = [mujoco.MjData(models[0]) for _ in range(max(1, nthread))]
-        B, nu, nsd = num_probe, models[0].nu, models[0].nsensordata
-        self.slot_models, self.slot_models0 = [models[0]] * B, [self.models0[0]] * B
-        self.state = np.zeros((B, layout.nstate))
-        self.sensordata = np.zeros((B, nsd))
-        self.frozen = np.zeros(B, dtype=bool)
-        self._ctrl = np.zeros((B, frame_skip, nu))
-        self._ctrl0 = np.zeros((B, 1, nu))
-        self._state_out = np.zeros((B, frame_skip, layout.nstate))
-        self._sensor_out = np.zeros((B, frame_skip, nsd))
-        self._reached = np.zeros((B, layout.nstate))
-        self._state0_out = np.zeros((B, 1, layout.nstate))
-        self._sensor0_out = np.zeros((B, 1, nsd))
+        self.models_reset = _models_without_actuation(models)
+        self.batch = Batch(models[0], nsim=num_probe, nthread=nthread, persistent=True)
+        self.slot_models = [models[0]] * num_probe
+        self.batch.set_models(self.slot_models)
+        self.full = _state_columns(models[0], FULLPHYSICS)  # the batch's state rows hold every integration component
+        self.ctrl, self.sensordata = self.batch.bind("ctrl"), self.batch.bind("sensordata")
+        self.frozen = np.zeros(num_probe, dtype=bool)
+        self.last = np.zeros((num_probe, layout.nstate))  # the FULLPHYSICS state and readings last observed
+        self.last_sensordata = np.zeros((num_probe, models[0].nsensordata))
 
     def _readout(self, state, sensordata):
         r = Readout(self.layout, state, sensordata)
         return self.body.observation(r), self.body.reward(r)
 
     def reset(self, systems: np.ndarray, slots: np.ndarray, states: np.ndarray) -> np.ndarray:
+        b, ids = self.batch, slots.astype(np.int32)
+        resetting = self.slot_models.copy()
         for s, i in zip(slots.tolist(), systems.tolist()):
-            self.slot_models[s], self.slot_models0[s] = self.models[i], self.models0[i]
+            resetting[s], self.slot_models[s] = self.models_reset[i], self.models[i]
+        b.set_models(resetting)
+        b.reset(ids, stage=mujoco.mjtStage.mjSTAGE_NONE)
         states = states.copy()
         states[:, self.layout.time] += _CLOCK_OFFSET
-        _, sensordata = self.rollout.rollout([self.models_reset[i] for i in systems], self.datas, states,
-                                             np.zeros((len(systems), 1, self._ctrl.shape[-1])), nstep=1)
-        self.state[slots], self.sensordata[slots], self.frozen[slots] = states, sensordata[:, 0], False
-        obs, _ = self._readout(self.state[slots], self.sensordata[slots])
+        b.state[np.ix_(ids, self.full)] = states
+        b.forward(ids)  # dm_control's after-reset mj_forward: the readings at reset
+        sensordata = self.sensordata[ids]
+        b.set_models(self.slot_models)
+        b.forward(ids, stage=mujoco.mjtStage.mjSTAGE_VEL)  # where the next step starts from
+        self.last[slots], self.last_sensordata[slots], self.frozen[slots] = states, sensordata, False
+        obs, _ = self._readout(states, sensordata)
         return obs
 
     def step(self, action: np.ndarray):
-        self._ctrl[:] = action[:, None, :]
-        self.rollout.rollout(self.slot_models, self.datas, self.state, self._ctrl, skip_checks=True, nstep=self.frame_skip,
-                             state=self._state_out, sensordata=self._sensor_out, control_spec=int(mujoco.mjtState.mjSTATE_CTRL))
-        np.copyto(self._reached, self._state_out[:, -1])
-        self.rollout.rollout(self.slot_models0, self.datas, self._reached, self._ctrl0, skip_checks=True, nstep=1,
-                             state=self._state0_out, sensordata=self._sensor0_out, control_spec=int(mujoco.mjtState.mjSTATE_CTRL))
-        state = self._reached.copy()
-        sensordata = np.where(self.layout.acc_stage, self._sensor_out[:, -1], self._sensor0_out[:, 0])
+        b = self.batch
+        self.ctrl[:] = action
+        bad = self.frozen.copy()
+        ids = None if not bad.any() else np.flatnonzero(~bad).astype(np.int32)
+        try:
+            b.step(ids, nstep=self.frame_skip, stage=mujoco.mjtStage.mjSTAGE_VEL)
+        except SimulationError as e:  # those kept their state; treat them as diverged
+            bad[e.ids] = True
+        state, sensordata = b.state[:, self.full], self.sensordata.copy()
         t = self.layout.time.start
-        bad = (self.frozen | (state[:, t] < self.state[:, t])
-               | ~np.isfinite(state).all(1) | ~np.isfinite(sensordata).all(1))
-        state[bad], sensordata[bad] = self.state[bad], self.sensordata[bad]
+        bad |= ((state[:, t] < self.last[:, t])  # MuJoCo reset a diverged system
+                | ~np.isfinite(state).all(1) | ~np.isfinite(sensordata).all(1))
+        if bad.any():
+            state[bad], sensordata[bad] = self.last[bad], self.last_sensordata[bad]
         obs, reward = self._readout(state, sensordata)
         wrong = ~np.isfinite(obs).all(1) | ~np.isfinite(reward)
         if wrong.any():  # a finite state the task still cannot read: freeze it too
             bad |= wrong
-            state[bad], sensordata[bad] = self.state[bad], self.sensordata[bad]
+            state[bad], sensordata[bad] = self.last[bad], self.last_sensordata[bad]
             obs, reward = self._readout(state, sensordata)
-        for s in np.flatnonzero(bad & ~self.frozen).tolist():
-            self.slot_models[s] = self.slot_models0[s]  # without forces it cannot blow up again (its state is restored anyway)
-        self.state, self.sensordata, self.frozen = state, sensordata, bad
+        self.last, self.last_sensordata, self.frozen = state, sensordata, bad
         return obs, reward, bad.copy()
 
     def physics_state(self) -> np.ndarray:
-        state = self.state.copy()
+        state = self.last.copy()
         state[:, self.layout.time] -= _CLOCK_OFFSET
         return state
 
