@@ -136,6 +136,7 @@ class SystemsEnv(EnvBase):
         low = torch.as_tensor(low, dtype=torch.float32).expand(action_dim)
         high = torch.as_tensor(high, dtype=torch.float32).expand(action_dim)
         self.action_spec = Bounded(low=low.expand(*B, action_dim), high=high.expand(*B, action_dim), shape=(*B, action_dim))
+        self._action_shape = self.action_spec.shape
         self.observation_spec = Composite(
             {
                 keys.OBS: Unbounded(shape=(*B, obs_dim)),
@@ -197,17 +198,17 @@ class SystemsEnv(EnvBase):
         return self._output(obs.to(torch.float32), reward=reward)
 
     def _check_action(self, action: torch.Tensor) -> None:
-        expected = self.action_spec.shape
+        expected = self._action_shape  # not self.action_spec: a spec lookup on every step
         if action.shape != expected:
             raise ValueError(f"{type(self).__name__}: action has shape {tuple(action.shape)}, expected {tuple(expected)}")
-        bad = ~torch.isfinite(action).all(-1)
-        if bad.any():
+        if not torch.isfinite(action).all():
+            bad = ~torch.isfinite(action).all(-1)
             systems = self.system_ids[self._slots[bad]].tolist()
             raise ValueError(f"{type(self).__name__}: non-finite action for systems {systems[:10]} (field 'action')")
 
     def _output(self, obs: torch.Tensor, reward: torch.Tensor | None) -> TensorDict:
         if self.obs_noise > 0:
-            obs = obs + self.obs_noise * torch.randn(obs.shape, generator=self._generator)
+            obs = torch.randn(obs.shape, generator=self._generator).mul_(self.obs_noise).add_(obs)
         truncated = (self._steps >= self.horizon).unsqueeze(-1)
         td = TensorDict(
             {
