@@ -5,7 +5,7 @@ actions, counted in system-control-steps per second (one system advanced by one 
 i.e. frame-skip physics steps). Also times building a 1000-system fleet from a cold model cache.
 The last output line is one JSON object.
 
-    python benchmarks/fleet_step.py --body cheetah --systems 256 --steps 200
+    python benchmarks/fleet_step.py --body cheetah --systems 256 --steps 200 --rounds 5
 """
 
 from __future__ import annotations
@@ -13,6 +13,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import statistics
 import time
 
 import mujoco
@@ -58,11 +59,14 @@ def main() -> None:
     parser.add_argument("--body", default="cheetah")
     parser.add_argument("--systems", type=int, default=256)
     parser.add_argument("--steps", type=int, default=200, help="control steps timed on the fast backend and raw loop")
-    parser.add_argument("--reference-steps", type=int, default=10, help="control steps timed on the reference backend")
+    parser.add_argument("--reference-steps", type=int, default=20, help="control steps timed on the reference backend")
+    parser.add_argument("--rounds", type=int, default=5, help="alternating rounds of the three timings")
     parser.add_argument("--control-timestep", type=float, default=None, help="seconds per action (default: the body's)")
     parser.add_argument("--nthread", type=int, default=None)
     parser.add_argument("--seed", type=int, default=0)
+    parser.add_argument("--torch-threads", type=int, default=1, help="as the recipes' torch_threads default")
     args = parser.parse_args()
+    torch.set_num_threads(args.torch_threads)
 
     compile_system.cache_clear()
     start = time.perf_counter()
@@ -75,14 +79,21 @@ def main() -> None:
     low, high = fast.action_spec.space.low, fast.action_spec.space.high
     actions = low + (high - low) * torch.rand(args.steps, *low.shape, generator=g)
 
-    fast_rate = fleet_rate(fast, actions)
-    fast.reset()
-    raw = raw_rate(fast, actions)
     reference = make_fleet(args.body, backend="reference", **common)
-    reference_rate = fleet_rate(reference, actions[: args.reference_steps])
+    # Rounds alternate the three paths, so a load change on this shared machine hits them alike;
+    # each figure is the median over rounds.
+    rounds = {"fast": [], "reference": [], "raw": []}
+    for _ in range(args.rounds):
+        rounds["fast"].append(fleet_rate(fast, actions))
+        rounds["reference"].append(fleet_rate(reference, actions[: args.reference_steps]))
+        fast.reset()
+        rounds["raw"].append(raw_rate(fast, actions))
+    fast_rate, reference_rate, raw = (statistics.median(rounds[k]) for k in ("fast", "reference", "raw"))
+    ratios = [f / r for f, r in zip(rounds["fast"], rounds["reference"])]
 
-    print(f"fast {fast_rate:,.0f}  reference {reference_rate:,.0f}  raw {raw:,.0f} system-steps/s; "
-          f"fast/reference {fast_rate / reference_rate:.1f}x, fast/raw {fast_rate / raw:.2f}x")
+    print(f"fast {fast_rate:,.0f}  reference {reference_rate:,.0f}  raw {raw:,.0f} system-steps/s (medians of "
+          f"{args.rounds} rounds); fast/reference {fast_rate / reference_rate:.1f}x (per round "
+          f"{min(ratios):.1f}-{max(ratios):.1f}x), fast/raw {fast_rate / raw:.2f}x")
     print(json.dumps({
         "body": args.body,
         "systems": args.systems,
@@ -91,7 +102,10 @@ def main() -> None:
         "reference_steps_per_s": round(reference_rate, 1),
         "raw_mujoco_steps_per_s": round(raw, 1),
         "build_1000_s": round(build_1000_s, 4),
-        "nthread": fast._sim.rollout.nthread,
+        "fast_over_reference": round(fast_rate / reference_rate, 2),
+        "fast_over_raw": round(fast_rate / raw, 3),
+        "rounds": {k: [round(v, 1) for v in vs] for k, vs in rounds.items()},
+        "nthread": fast._sim.batch.nthread,
         "load_avg_1m": os.getloadavg()[0],  # other processes on the machine slow the threaded fast path most
     }))
 
