@@ -47,7 +47,8 @@ def test_fast_equals_reference(body):
     assert obs_f.std() > 0.05 and rew_f.shape == (8, 4, 1)
     torch.testing.assert_close(obs_f, obs_r, atol=1e-5, rtol=0)
     torch.testing.assert_close(rew_f, rew_r, atol=1e-5, rtol=0)
-    np.testing.assert_allclose(fast.physics_state(), reference.physics_state(), atol=1e-9)
+    # the same MuJoCo calls in the same order as dm_control (warm start included): equal to rounding
+    np.testing.assert_allclose(fast.physics_state(), reference.physics_state(), atol=1e-14, rtol=0)
 
 
 def test_fast_equals_reference_dm_control_reset_and_other_control_step():
@@ -187,3 +188,14 @@ def test_benchmark_script_prints_its_json_last():
         assert result[key] > 0, key
     assert result["body"] == "cheetah" and result["systems"] == 8
     assert len(result["rounds"]["fast"]) == 2
+
+
+def test_fast_backend_does_not_depend_on_thread_count():
+    """Each slot keeps its own MjData (warm start included), so threads only split the work."""
+    kwargs = dict(num_systems=12, anomaly_ratio=0.25, num_probe=6, horizon=3, seed=4)
+    states = []
+    for nthread in (1, 3):
+        fleet = make_fleet("hopper", nthread=nthread, **kwargs)
+        _probe(fleet, _random_actions(fleet, 7))
+        states.append(fleet.physics_state())
+    np.testing.assert_array_equal(states[0], states[1])
