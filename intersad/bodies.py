@@ -138,12 +138,6 @@ class Layout:
             mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_SENSOR, i): slice(model.sensor_adr[i], model.sensor_adr[i] + model.sensor_dim[i])
             for i in range(model.nsensor)
         }
-        # Acceleration-stage sensors (touch, force, accelerometer, ...) are read, as dm_control does,
-        # from the last physics step; position/velocity ones from the state reached.
-        self.acc_stage = np.zeros(model.nsensordata, dtype=bool)
-        for i in range(model.nsensor):
-            if model.sensor_needstage[i] == mujoco.mjtStage.mjSTAGE_ACC:
-                self.acc_stage[model.sensor_adr[i] : model.sensor_adr[i] + model.sensor_dim[i]] = True
 
     def sensor_names(self, *types: mujoco.mjtSensor) -> list[str]:
         """Names of the sensors of the given types, in model order (how dm_control lists them)."""
