@@ -2,11 +2,15 @@
 
 A checkpoint is one ``torch.save`` file per trained method, holding the modules themselves (so a
 user's own encoder scores without its recipe), their optimizers, the iteration reached, the RNG
-states, the body it was trained on and the run's config. The replay buffer is dumped with
-torchrl's ``dumps`` into the parent of its storage directory: a buffer whose memmap storage lives
-at ``<dir>/storage`` dumps to ``<dir>`` without copying (any other place would copy the whole
-pre-allocated storage, gigabytes at the paper's capacity of 1e6).
-Writes go to a temporary file first, so an interruption during a save loses nothing.
+states, the replay buffer's length and writer position, the body it was trained on and the run's
+config. It is written to a temporary file, synced, and renamed over the previous one: a resume
+finds either the whole new checkpoint or the whole previous one.
+
+The replay buffer's trajectories stay in its memmap storage at ``<dir>/storage`` (dumped in place
+with torchrl's ``dumps`` to ``<dir>``, no copy; any other place would copy the whole pre-allocated
+storage, gigabytes at the paper's capacity of 1e6). Whatever the storage holds past the
+checkpoint's length is ignored on a resume. A buffer that wraps around overwrites slots the
+checkpoint still needs, so it is saved with a copy of its data (``replay_data=True``).
 """
 
 from __future__ import annotations
@@ -16,8 +20,15 @@ from pathlib import Path
 
 import torch
 
+from intersad.config import ConfigError
+from intersad.replay import load_replay_state, replay_state
 
-class BodyMismatchError(ValueError):
+
+class CheckpointError(ConfigError):
+    """A checkpoint file that is missing, unreadable (truncated, corrupt) or not an InterSAD checkpoint."""
+
+
+class BodyMismatchError(CheckpointError):
     """A checkpoint trained on one kind of system was loaded for another."""
 
 
@@ -43,7 +54,8 @@ class Checkpointer:
         return self.path.exists()
 
     def save(self, *, iteration: int, modules: dict, optimizers: dict, env=None, buffer=None, done=False,
-             extra: dict | None = None) -> None:
+             extra: dict | None = None, replay_data: bool = False) -> None:
+        """Write the checkpoint atomically; ``replay_data`` also copies the buffer's trajectories into it."""
         self.directory.mkdir(parents=True, exist_ok=True)
         state = {
             "body": self.body,
@@ -55,13 +67,12 @@ class Checkpointer:
             "optimizers": {name: o.state_dict() for name, o in optimizers.items()},
             "torch_rng": torch.get_rng_state(),
             "env_rng": None if env is None else env.episode_rng_state,
+            "replay": None if buffer is None else replay_state(buffer, with_data=replay_data),
             "extra": extra or {},
         }
-        tmp = self.path.with_suffix(".tmp")
-        torch.save(state, tmp)
-        if buffer is not None:
-            buffer.dumps(replay_dump_dir(buffer))
-        os.replace(tmp, self.path)
+        if buffer is not None and not replay_data and len(buffer):
+            buffer.dumps(replay_dump_dir(buffer))  # the storage's metadata; its data is already in place
+        atomic_save(state, self.path)
 
     def load(self) -> dict:
         return load_checkpoint(self.path, body=self.body)
@@ -76,9 +87,23 @@ class Checkpointer:
         torch.set_rng_state(state["torch_rng"])
         if env is not None and state["env_rng"] is not None:
             env.set_rng_state(state["env_rng"])
-        if buffer is not None and (replay_dump_dir(buffer) / "storage").exists():
-            buffer.loads(replay_dump_dir(buffer))
+        if buffer is not None:
+            if state.get("replay") is None:
+                raise CheckpointError(f"{self.path}: saved without a replay buffer, and this run trains with one")
+            saved = state["replay"]
+            load_replay_state(buffer, saved, None if saved["with_data"] else replay_dump_dir(buffer))
         return state
+
+
+def atomic_save(obj, path: Path) -> None:
+    """``torch.save`` to ``path`` all or nothing: a temporary file, synced to disk, renamed over ``path``."""
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_suffix(".tmp")
+    with open(tmp, "wb") as f:
+        torch.save(obj, f)
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, path)
 
 
 def replay_dump_dir(buffer) -> Path:
@@ -95,9 +120,18 @@ def replay_dump_dir(buffer) -> Path:
 def load_checkpoint(path: str | os.PathLike, body: str | None = None) -> dict:
     """Read a checkpoint; with ``body``, refuse one trained on another kind of system."""
     path = Path(path)
-    if not path.exists():
-        raise FileNotFoundError(f"no checkpoint at {path}")
-    state = torch.load(path, weights_only=False)
+    if not path.is_file():
+        raise CheckpointError(f"{path}: no checkpoint file there")
+    try:
+        # not weights_only: the checkpoint holds the modules themselves (a user's encoder class included)
+        state = torch.load(path, weights_only=False)
+    except Exception as e:  # truncated, corrupt, or not a torch file at all
+        reason = str(e).splitlines()[0] if str(e) else type(e).__name__
+        raise CheckpointError(f"{path}: unreadable ({reason}); it is damaged: delete it to retrain that method") from e
+    missing = [k for k in ("body", "config", "modules", "iteration") if not isinstance(state, dict) or k not in state]
+    if missing:
+        raise CheckpointError(f"{path}: not an InterSAD method checkpoint (no {', '.join(missing)}); score.py takes "
+                              f"a checkpoints/<method>/[seed<S>/]checkpoint.pt file")
     if body is not None and state["body"] != body:
         raise BodyMismatchError(
             f"checkpoint {path} was trained on body '{state['body']}', this run uses body '{body}'"

@@ -32,6 +32,7 @@ from torchrl.objectives import DDPGLoss, SoftUpdate
 from tqdm import tqdm
 
 from intersad import keys
+from intersad.checkpoint import Checkpointer
 
 
 def make_critic(env: EnvBase, hidden=(400, 300)) -> ValueOperator:
@@ -93,6 +94,8 @@ def train_ddpg(
     critic_hidden=(400, 300),
     seed: int = 0,
     progress: bool | Callable[[int, dict], None] = False,
+    checkpointer: Checkpointer | None = None,
+    checkpoint_every: int = 10,
 ) -> TensorDictModule:
     """Train ``actor`` (OBS -> ACTION in the action bounds) by DDPG on ``env``'s reward; return it.
 
@@ -111,12 +114,17 @@ def train_ddpg(
         progress: ``True`` for a tqdm bar, or a callable ``(iteration, metrics)`` called every iteration
             with ``return`` (mean episode return of the batch, exploration on), ``frames``, ``updates``,
             ``loss_value``, ``loss_actor`` (these two once updates start) and ``time``.
+        checkpointer: resumes from its checkpoint if there is one (exactly: networks, target networks,
+            optimisers, replay contents, RNG states) and saves every ``checkpoint_every`` iterations
+            and at the end; a finished checkpoint returns the trained actor at once.
 
     Returns:
         ``actor`` itself, trained; it holds no exploration noise, so probing with it is deterministic.
     """
     if not (isinstance(iterations, int) and iterations >= 1):
         raise ValueError(f"iterations must be a positive int, got {iterations!r}")
+    if not (isinstance(checkpoint_every, int) and checkpoint_every >= 1):
+        raise ValueError(f"checkpoint_every must be a positive int, got {checkpoint_every!r}")
     torch.manual_seed(seed)
     horizon = int(env.horizon)
     frames_per_batch = env.batch_size.numel() * horizon
@@ -136,15 +144,23 @@ def train_ddpg(
     optim_critic = torch.optim.Adam(
         loss.value_network_params.values(True, True), lr=lr_critic, weight_decay=critic_weight_decay
     )
+    modules, optimizers = {"policy": actor, "loss": loss}, {"actor": optim_actor, "critic": optim_critic}
+    start, frames, updates = 0, 0, 0
+    if checkpointer is not None and checkpointer.exists():
+        state = checkpointer.restore(modules=modules, optimizers=optimizers, env=env, buffer=buffer)
+        start, frames, updates = state["iteration"], state["extra"]["frames"], state["extra"]["updates"]
+    if start >= iterations:
+        return actor
     collector = Collector(
         collect_env,
         explore,
         frames_per_batch=frames_per_batch,
-        total_frames=iterations * frames_per_batch,
-        init_random_frames=warmup_frames,
+        total_frames=(iterations - start) * frames_per_batch,
+        init_random_frames=max(0, warmup_frames - frames),
         auto_register_policy_transforms=False,  # make_exploration adds what OU needs
     )
-    collector.set_seed(seed)
+    if start == 0:  # a resumed env continues from the checkpoint's random state instead
+        collector.set_seed(seed)
 
     def update(batch):
         loss_value, _ = loss.loss_value(batch)
@@ -159,9 +175,9 @@ def train_ddpg(
         return loss_value.item(), loss_actor.item()
 
     log = progress if callable(progress) else None
-    bar = tqdm(total=iterations, desc="DDPG", disable=progress is not True)
-    start, frames, updates = time.perf_counter(), 0, 0
-    for i, data in enumerate(collector):  # data: [B, T], one episode per slot
+    bar = tqdm(total=iterations, initial=start, desc="DDPG", disable=progress is not True)
+    t0 = time.perf_counter()
+    for i, data in enumerate(collector, start=start):  # data: [B, T], one episode per slot
         buffer.extend(data.select(*transition_keys).reshape(-1))
         frames += data.numel()
         metrics = {"return": data[keys.NEXT, keys.REWARD].sum(-2).mean().item(), "frames": frames}
@@ -169,11 +185,15 @@ def train_ddpg(
             losses = [update(buffer.sample()) for _ in range(updates_per_iteration)]
             updates += updates_per_iteration
             metrics["loss_value"], metrics["loss_actor"] = torch.tensor(losses).mean(0).tolist()
-        metrics.update(updates=updates, time=time.perf_counter() - start)
+        metrics.update(updates=updates, time=time.perf_counter() - t0)
         if log is not None:
             log(i, metrics)
         bar.set_postfix({k: metrics[k] for k in ("return", "loss_value") if k in metrics}, refresh=False)
         bar.update()
+        done = i + 1 == iterations
+        if checkpointer is not None and (done or (i + 1) % checkpoint_every == 0):
+            checkpointer.save(iteration=i + 1, modules=modules, optimizers=optimizers, env=env, buffer=buffer,
+                              done=done, replay_data=True, extra={"frames": frames, "updates": updates})
     bar.close()
     collector.shutdown(close_env=False)
     return actor

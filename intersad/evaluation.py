@@ -96,13 +96,35 @@ def response_spread(fleet, policy, scale: torch.Tensor | None = None, seed: int 
     return obs.var(0, unbiased=False).mean().item()
 
 
+def unstable_systems(td: TensorDictBase) -> np.ndarray:
+    """``[N]`` bool: the systems whose simulation diverged at any step of the probe (none for
+    systems that cannot diverge, whose trajectories carry no such flag)."""
+    flag = td.get((keys.NEXT, *keys.UNSTABLE), None)
+    if flag is None:
+        return np.zeros(td.shape[0], dtype=bool)
+    return flag.reshape(td.shape[0], -1).any(-1).numpy()
+
+
+def unstable_first(scores: np.ndarray, unstable: np.ndarray) -> np.ndarray:
+    """``scores`` with every unstable system moved above every stable one, in their own score order.
+
+    A system that diverges under a probe is the most anomalous there is, whatever its frozen
+    state looks like to a detector."""
+    scores = np.asarray(scores, dtype=np.float64)
+    if not unstable.any() or unstable.all():
+        return scores
+    lift = scores[~unstable].max() - scores[unstable].min() + 1.0
+    return np.where(unstable, scores + lift, scores)
+
+
 def score(td: TensorDictBase, method: Method, seed: int) -> tuple[np.ndarray, np.ndarray]:
-    """The method's feature matrix ``[N, F]`` and its anomaly scores ``[N]`` (higher = more abnormal)."""
+    """The method's feature matrix ``[N, F]`` and its anomaly scores ``[N]`` (higher = more abnormal;
+    systems that went unstable while probed rank above all others, see ``unstable_first``)."""
     detector = method.detector
     if isinstance(detector, str):
         detector = make_detector(detector, random_state=seed, **method.detector_kwargs)
     x = features(td, kind=method.feature, encoder=method.encoder)
-    return x, np.asarray(detector.fit(x).decision_scores_)
+    return x, unstable_first(detector.fit(x).decision_scores_, unstable_systems(td))
 
 
 def evaluate(
@@ -121,17 +143,18 @@ def evaluate(
         repeats: independent test fleets (the paper: 10 for -T, 5 for -R).
         seed: base seed; repeat ``r`` uses ``seed + r``.
 
-    Returns: ``{name: {"summary": {roc_auc_mean, ...}, "repeats": [...], and the first repeat's
-    "scores", "labels" and "features"}}``. A method trained with several seeds has one entry: its
-    summary pools the repeats of every seed, ``"per_seed"`` lists each seed's summary and its
-    first seed's scores are the ones kept.
+    Returns: ``{name: {"summary": {roc_auc_mean, ...}, "repeats": [...], "unstable": [...], and
+    the first repeat's "scores", "labels" and "features"}}``; ``"unstable"`` lists, per repeat, the
+    indices of the systems that diverged under the method's probe (ranked first by ``score``). A
+    method trained with several seeds has one entry: its summary pools the repeats of every seed,
+    ``"per_seed"`` lists each seed's summary and its first seed's scores are the ones kept.
     """
     if repeats < 1:
         raise ValueError(f"repeats must be >= 1, got {repeats}")
     names = [m.key for m in methods]
     if len(set(names)) != len(names):
         raise ValueError(f"method names must be unique (per training seed), got {names}")
-    results = {m.key: {"repeats": []} for m in methods}
+    results = {m.key: {"repeats": [], "unstable": []} for m in methods}
     bar = tqdm(total=repeats * len(methods), desc="evaluate", disable=not progress, dynamic_ncols=True)
     for r in range(repeats):
         fleet = make_test_fleet(seed + r)
@@ -139,11 +162,14 @@ def evaluate(
             fleet.set_seed(seed + r)  # every method meets the same initial states and noise draws
             if m.scorer is not None:
                 labels, x, scores = fleet.labels.numpy(), None, np.asarray(m.scorer(fleet, seed + r))
+                unstable = []
             else:
                 td = probe(fleet, m.policy(r))
                 labels = td[keys.LABEL][:, 0].numpy()
                 x, scores = score(td, m, seed + r)
+                unstable = td[keys.SYSTEM_INDEX][unstable_systems(td), 0].tolist()
             results[m.key]["repeats"].append(detection_metrics(labels, scores))
+            results[m.key]["unstable"].append(unstable)
             if r == 0:
                 results[m.key].update(scores=scores, labels=labels, features=x)
             bar.update(1)
@@ -162,8 +188,9 @@ def _pool_seeds(results: dict, methods: list[Method]) -> dict:
         if m.seed is None:
             pooled[m.name] = r
             continue
-        entry = pooled.setdefault(m.name, {**r, "repeats": [], "per_seed": []})
+        entry = pooled.setdefault(m.name, {**r, "repeats": [], "unstable": [], "per_seed": []})
         entry["repeats"] += r["repeats"]
+        entry["unstable"] += r["unstable"]
         entry["per_seed"].append({"seed": m.seed, "roc_auc_mean": r["summary"]["roc_auc_mean"],
                                   "ap_mean": r["summary"]["ap_mean"]})
     for entry in pooled.values():
@@ -189,11 +216,13 @@ def random_probing(prefix: str, horizon: int, action_dim: int, feature: str) -> 
 
 
 def tables(results: dict, methods: list[Method]) -> dict:
-    """``{"methods": {name: summary}, "supplementary": {...}}`` for ``results.json``."""
+    """``{"methods": {name: summary}, "supplementary": {...}}`` for ``results.json``; each summary
+    has ``unstable``, the number of systems that diverged under the method's probes, all repeats."""
     extra = {m.name for m in methods if m.supplementary}
     out = {"methods": {}, "supplementary": {}}
     for name, r in results.items():
         entry = {k: float(v) for k, v in r["summary"].items()}
+        entry["unstable"] = sum(len(u) for u in r["unstable"])
         if "per_seed" in r:
             entry["per_seed"] = [{k: (int(v) if k == "seed" else float(v)) for k, v in s.items()}
                                  for s in r["per_seed"]]

@@ -7,6 +7,7 @@ user's recipe can swap any of them. One ``Run`` per process.
 
 from __future__ import annotations
 
+import json
 import re
 from dataclasses import dataclass
 from pathlib import Path
@@ -16,6 +17,7 @@ from omegaconf import DictConfig, OmegaConf
 
 from intersad import report
 from intersad.checkpoint import Checkpointer
+from intersad.config import ConfigError
 from intersad.probe_search import SearchResult, SearchSchedule, search_probe
 from intersad.tracking import make_logger
 from intersad.training import TrainSchedule, train
@@ -48,6 +50,32 @@ def slug(name: str) -> str:
     return re.sub(r"[^a-z0-9]+", "_", name.lower()).strip("_")
 
 
+# Config keys that cannot change what a method trains, so a resume may change them: where the run
+# lives and what it prints, which methods run, and the test protocol. (`seed` and `train.seeds`
+# pick training seeds, and each seed's checkpoints live apart.) Any other difference is refused.
+RESUME_FREE = ("seed", "train.seeds", "run_dir", "progress", "torch_threads", "logger", "replay.scratch_dir",
+               "train.checkpoint_every", "train.log_every", "baselines.ddpg_checkpoint_every", "test.num_systems",
+               "test.anomaly_ratio", "test.repeats", "test.seed", "test.defects", "test.detector", "baselines.random",
+               "baselines.paper_loop", "baselines.ddpg", "baselines.ablations", "baselines.rra",
+               "baselines.rra_rounds")
+
+
+def _flatten(d: dict, prefix: str = ""):
+    for k, v in d.items():
+        if isinstance(v, dict) and v:
+            yield from _flatten(v, f"{prefix}{k}.")
+        else:
+            yield f"{prefix}{k}", v
+
+
+def config_changes(old: dict, new: dict, free=RESUME_FREE) -> list[str]:
+    """``"key: old -> new"`` for every dotted key whose value differs, except keys under ``free``."""
+    a, b = dict(_flatten(old)), dict(_flatten(new))
+    unset = "<unset>"
+    return [f"{k}: {a.get(k, unset)} -> {b.get(k, unset)}" for k in sorted(set(a) | set(b))
+            if a.get(k, unset) != b.get(k, unset) and not any(k == f or k.startswith(f + ".") for f in free)]
+
+
 def training_seeds(seeds, base: int = 0) -> list[int]:
     """``train.seeds``: a count ``k`` (the seeds ``base .. base + k - 1``) or an explicit list of seeds."""
     if isinstance(seeds, bool):
@@ -77,8 +105,9 @@ class Run:
         self.cfg = cfg
         self.kind = kind
         self.dir = Path(cfg.run_dir)
-        self.dir.mkdir(parents=True, exist_ok=True)
         self.config = OmegaConf.to_container(cfg, resolve=True)
+        self._check_resume()
+        self.dir.mkdir(parents=True, exist_ok=True)
         torch.manual_seed(cfg.seed)
         # InterSAD's networks are small: one intra-op thread is fastest, and on a busy machine a
         # second thread that spins waiting for a core makes every LSTM call ~5x slower.
@@ -97,8 +126,25 @@ class Run:
             torch.manual_seed(seed)
             yield seed
 
+    def _check_resume(self) -> None:
+        """Refuse to resume methods trained under other settings (``RESUME_FREE`` aside), listing each."""
+        for path in sorted((self.dir / "checkpoints").glob("**/config.json")):
+            changes = config_changes(json.loads(path.read_text()), self.config)
+            if changes:
+                method = path.parent.relative_to(self.dir / "checkpoints")
+                raise ConfigError(f"run_dir={self.dir}: {method} was trained with other settings ("
+                                  f"{'; '.join(changes)}); resume with those values or use a new run_dir")
+
     def checkpointer(self, name: str, seed: int | None = None) -> Checkpointer:
-        return Checkpointer(self._seed_dir(self.dir / "checkpoints", name, seed), body=self.kind, config=self.config)
+        """The checkpoints of method ``name`` (and training seed): the directory starts with the
+        settings it is trained under (``config.json``), which a later resume must share."""
+        directory = self._seed_dir(self.dir / "checkpoints", name, seed)
+        if not (directory / "config.json").exists():
+            directory.mkdir(parents=True, exist_ok=True)
+            tmp = directory / "config.json.tmp"
+            tmp.write_text(json.dumps(self.config, indent=1, default=str))
+            tmp.replace(directory / "config.json")
+        return Checkpointer(directory, body=self.kind, config=self.config)
 
     @staticmethod
     def _seed_dir(base: Path, name: str, seed: int | None) -> Path:
@@ -145,18 +191,6 @@ class Run:
                           extra={"sensitivity": result.score, "history": result.history, "detector": result.detector})
         return result
 
-    def cached_policy(self, name: str, policy, fit, seed: int | None = None) -> torch.nn.Module:
-        """``fit(policy)`` once, then reload its weights from the run directory on a resume."""
-        path = self._seed_dir(self.dir / "checkpoints", name, seed) / "policy.pt"
-        if path.exists():
-            policy.load_state_dict(torch.load(path, weights_only=True))
-            return policy
-        policy = fit(policy)
-        path.parent.mkdir(parents=True, exist_ok=True)
-        torch.save(policy.state_dict(), path.with_suffix(".tmp"))
-        path.with_suffix(".tmp").replace(path)
-        return policy
-
     def report(self, sections: list[tuple[dict, dict]], payload: dict, title: str, embed: tuple = ()) -> dict:
         """Write ``results.json``, print the tables, plot ROC curves and the first section's embedding.
 
@@ -173,6 +207,11 @@ class Run:
             heading = title + "".join(f", {k}={v}" for k, v in tags.items())
             summaries = {name: r["summary"] for name, r in results.items()}
             print("\n" + report.markdown_table(summaries, heading))
+            for name, r in results.items():  # diverged systems are ranked first; say which they were
+                if any(r.get("unstable", ())):
+                    print(f"{name}: {sum(map(len, r['unstable']))} systems went unstable while probed over "
+                          f"{len(r['unstable'])} test fleets (ranked most anomalous); in the first fleet: "
+                          f"{r['unstable'][0][:20]}")
             report.plot_roc(results, self.dir / f"roc{suffix}.png", heading)
             for name in embed:
                 r = results[name]

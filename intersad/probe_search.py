@@ -32,6 +32,9 @@ import torch
 from tqdm import tqdm
 
 from components.policies import OpenLoopSequence
+from intersad.checkpoint import atomic_save
+from intersad.config import ConfigError
+from intersad.tracking import rewind
 
 
 @dataclass
@@ -101,25 +104,27 @@ def search_probe(
     settings = {"initial": schedule.initial, "population": schedule.population, "elites": schedule.elites,
                 "mutation_std": float(schedule.mutation_std), "seed": int(seed)}
     if path is not None and path.exists():
-        state = torch.load(path, weights_only=True)
+        try:
+            state = torch.load(path, weights_only=True)
+        except Exception as e:  # truncated or corrupt
+            raise ConfigError(f"{path}: unreadable search checkpoint ({str(e).splitlines()[0] if str(e) else e!r}); "
+                              f"delete it to search again") from e
         if tuple(state["candidates"].shape[1:]) != shape:
-            raise ValueError(f"search checkpoint {path} holds probes of shape {tuple(state['candidates'].shape[1:])}, "
+            raise ConfigError(f"search checkpoint {path} holds probes of shape {tuple(state['candidates'].shape[1:])}, "
                              f"this run searches {shape}")
         changed = {k: (v, settings[k]) for k, v in state.get("settings", {}).items() if v != settings[k]}
         if changed:
-            raise ValueError(f"search checkpoint {path} was written with other settings "
+            raise ConfigError(f"search checkpoint {path} was written with other settings "
                              f"{', '.join(f'search.{k}={a} (now {b})' for k, (a, b) in changed.items())}: "
                              f"resume with those, or start in a new run directory")
         candidates, scores, generation = state["candidates"], state["scores"], int(state["generation"])
         generator.set_state(state["rng"])
+        rewind(logger, name, generation)  # what a killed run logged past its checkpoint
 
     def save():
-        if path is None:
-            return
-        path.parent.mkdir(parents=True, exist_ok=True)
-        torch.save({"candidates": candidates, "scores": scores, "generation": generation,
-                    "rng": generator.get_state(), "settings": settings}, path.with_suffix(".tmp"))
-        os.replace(path.with_suffix(".tmp"), path)
+        if path is not None:
+            atomic_save({"candidates": candidates, "scores": scores, "generation": generation,
+                         "rng": generator.get_state(), "settings": settings}, path)
 
     total = schedule.initial + schedule.generations * schedule.population
     bar = tqdm(total=total, initial=len(scores), desc=name, disable=not progress, dynamic_ncols=True)
@@ -136,8 +141,8 @@ def search_probe(
         if generation < 0:  # the initial uniform random draw
             candidates = torch.rand(schedule.initial, *shape, generator=generator) * 2 - 1
             scores, generation = score_all(candidates), 0
+            _log(logger, name, scores, generation)  # before the save: a resume rewinds the log to it
             save()
-            _log(logger, name, scores, generation)
         while generation < schedule.generations:
             elites = candidates[scores.argsort(descending=True, stable=True)[: schedule.elites]]
             parents = elites[torch.arange(schedule.population) % schedule.elites]
@@ -145,8 +150,8 @@ def search_probe(
             new = (parents + step).clamp(-1.0, 1.0)
             candidates, scores = torch.cat([candidates, new]), torch.cat([scores, score_all(new)])
             generation += 1
-            save()
             _log(logger, name, scores, generation)
+            save()
     finally:
         bar.close()
 

@@ -43,3 +43,28 @@ def make_trajectory_buffer(
     if torch.device(device).type != "cpu":
         buffer.append_transform(DeviceCastTransform(device, orig_device="cpu"))
     return buffer
+
+
+def replay_state(buffer: TensorDictReplayBuffer, with_data: bool) -> dict:
+    """What a checkpoint keeps of ``buffer``: its length and writer position, and with ``with_data``
+    a copy of the filled storage.
+
+    Without the data, a resume reads the trajectories from the on-disk storage in place: exact as
+    long as no slot saved in the checkpoint is overwritten before the next one, i.e. the buffer
+    does not wrap. A buffer that can wrap before the run ends must be saved ``with_data``.
+    """
+    n = len(buffer)
+    data = buffer.storage.get(torch.arange(n)).clone() if with_data and n else None
+    return {"len": n, "writer": buffer.writer.state_dict(), "data": data, "with_data": with_data}
+
+
+def load_replay_state(buffer: TensorDictReplayBuffer, state: dict, dump_dir=None) -> None:
+    """Put ``buffer`` back where ``replay_state`` found it (reading ``dump_dir`` in place if no data was saved)."""
+    if state["data"] is not None:
+        buffer.storage.set(torch.arange(state["len"]), state["data"])
+    elif state["len"]:
+        buffer.loads(dump_dir)
+    # The on-disk dump may be newer than the checkpoint (a kill between the two writes): the
+    # checkpoint's length and cursor are the truth; slots past them are ignored and rewritten.
+    buffer.storage._len = state["len"]
+    buffer.writer.load_state_dict(state["writer"])

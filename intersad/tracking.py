@@ -37,3 +37,21 @@ def make_logger(backend: str, run_dir: str | Path, exp_name: str, *, project: st
     if config is not None:
         logger.log_hparams(config)
     return logger
+
+
+def rewind(logger, prefix: str, step: int) -> None:
+    """Forget what ``logger`` holds under ``prefix`` after ``step``: a resumed run logs those steps again.
+
+    The CSV logger's files are cut back, so a resumed run's log reads as an uninterrupted one. A
+    wandb run is a new run per process (offline files are never edited), so there is nothing to cut.
+    """
+    if not isinstance(logger, CSVLogger):
+        return
+    root = Path(logger.experiment.log_dir) / "scalars" / prefix
+    for path in root.rglob("*.csv") if root.is_dir() else ():
+        lines = path.read_text().splitlines(keepends=True)
+        kept = [line for line in lines if int(line.split(",", 1)[0]) <= step]
+        if len(kept) < len(lines):
+            tmp = path.with_suffix(".tmp")
+            tmp.write_text("".join(kept))
+            tmp.replace(path)

@@ -13,6 +13,7 @@ are anomalous.
 from __future__ import annotations
 
 import math
+import shutil
 from dataclasses import dataclass
 
 import torch
@@ -22,7 +23,8 @@ from torchrl.collectors import Collector
 from tqdm import tqdm
 
 from intersad import keys
-from intersad.checkpoint import Checkpointer
+from intersad.checkpoint import Checkpointer, replay_dump_dir
+from intersad.tracking import rewind
 
 
 @dataclass
@@ -106,10 +108,18 @@ def train(
     modules = {"policy": policy, "model_loss": model_loss}
     optimizers = {"model": model_optim, "policy": policy_optim}
 
+    # A ring buffer that wraps overwrites slots a checkpoint still needs: it is saved with its data.
+    wraps = buffer is not None and buffer.storage.max_size < schedule.iterations * env.batch_size.numel()
+    on_disk = buffer is not None and getattr(buffer.storage, "scratch_dir", None) is not None
+    if checkpointer is not None and on_disk and (wraps or not checkpointer.exists()):
+        # a storage no checkpoint reads in place (a fresh start's, or one refilled from the checkpoint's
+        # copy) is a killed run's leftover: it goes, as torchrl will not write over it
+        shutil.rmtree(replay_dump_dir(buffer), ignore_errors=True)
     start, best = 0, {"score": float("inf"), "policy": None, "iteration": None}
     if checkpointer is not None and checkpointer.exists():
         state = checkpointer.restore(modules=modules, optimizers=optimizers, env=env, buffer=buffer)
         start, best = state["iteration"], state.get("extra", {}).get("selection", best)
+    rewind(logger, name, start)  # what a killed run logged after its checkpoint is logged again
     remaining = schedule.iterations - start
     metrics: dict = {}
     if remaining <= 0:
@@ -175,7 +185,7 @@ def train(
             ):
                 checkpointer.save(
                     iteration=iteration, modules=modules, optimizers=optimizers, env=env, buffer=buffer, done=last,
-                    extra={"selection": best},
+                    extra={"selection": best}, replay_data=wraps,
                 )
     finally:
         bar.close()

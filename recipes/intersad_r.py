@@ -15,21 +15,59 @@ from omegaconf import DictConfig
 from tensordict.nn import TensorDictSequential
 from torchrl.modules import AdditiveGaussianModule
 
-from components.encoders import make_decoder, make_encoder
+from components.detectors import DETECTORS
+from components.encoders import ENCODERS, make_decoder, make_encoder
 from components.policies import make_policy
 from components.rra import RRA, env_pull
 from components.users import make_users
 from intersad import keys
 from intersad.anomalies import RewardBias, RewardScale, choose_anomalous
+from intersad.config import (
+    ConfigError,
+    batch_fits_fleet,
+    boolean,
+    choice,
+    enough_test_anomalies,
+    integer,
+    number,
+    numbers,
+    one_line_errors,
+    recipe_rules,
+    subset,
+    validate,
+)
 from intersad.evaluation import Method, evaluate, random_probing, tables
+from intersad.features import FEATURE_KINDS
 from intersad.fleet import make_fleet
-from intersad.losses import RewardPredictionLoss, SENLoss
+from intersad.losses import SEN_FORMS, RewardPredictionLoss, SENLoss
 from intersad.pipeline import Run, variants
 from intersad.replay import make_trajectory_buffer
 
+REWARD_ANOMALIES = {"scale": RewardScale, "bias": RewardBias}
+# What each config key may be; checked before anything is built (intersad/config.py).
+RULES = {
+    **recipe_rules(detectors=DETECTORS, encoders=ENCODERS, features=FEATURE_KINDS),
+    "env.kind": choice("users", "fleet"), "env.horizon": integer(min=1), "env.obs_noise": number(min=0),
+    "train.explore_std": number(min=0), "anomaly.strengths": numbers(min_len=1),
+    "model.reward_hidden": integer(min=1), "sen.form": choice(*SEN_FORMS), "sen.target": choice("reward", "embedding"),
+    "sen.relative_eps": number(min=0, open_min=True),
+    "baselines.random": boolean, "baselines.rra": boolean, "baselines.rra_rounds": integer(min=1),
+    "baselines.ablations": subset("sen"),
+}
+
+
+def reward_anomaly_known(cfg):
+    if cfg.env.kind == "fleet" and cfg.env.reward_anomaly not in REWARD_ANOMALIES:
+        return f"env.reward_anomaly={cfg.env.reward_anomaly}: must be one of {sorted(REWARD_ANOMALIES)}"
+
+
+CHECKS = (enough_test_anomalies, batch_fits_fleet, reward_anomaly_known)
+
 
 @hydra.main(config_path="config/intersad_r", config_name="config", version_base=None)
+@one_line_errors
 def main(cfg: DictConfig) -> None:
+    validate(cfg, RULES, CHECKS)
     run = Run(cfg, kind=cfg.env.name, exp_name=f"intersad_r-{cfg.env.name}")
     env_cfg = cfg.env
 
@@ -39,19 +77,17 @@ def main(cfg: DictConfig) -> None:
             return make_users(env_cfg.name, num_users=num, anomaly_ratio=anomaly_ratio, fake_click_ratio=strength,
                               num_probe=num_probe, horizon=env_cfg.horizon, seed=seed,
                               weights_dir=env_cfg.weights_dir, obs_noise=env_cfg.obs_noise)
-        if env_cfg.kind == "fleet":
-            kinds = {"scale": RewardScale, "bias": RewardBias}
-            if env_cfg.reward_anomaly not in kinds:
-                raise ValueError(f"env.reward_anomaly={env_cfg.reward_anomaly!r} is not one of {sorted(kinds)}")
-            sensor = kinds[env_cfg.reward_anomaly](choose_anomalous(num, anomaly_ratio, seed=seed), strength)
-            return make_fleet(env_cfg.body, num_systems=num, anomaly_ratio=0.0, num_probe=num_probe,
-                              horizon=env_cfg.horizon, obs_noise=env_cfg.obs_noise, seed=seed, reward_anomaly=sensor)
-        raise ValueError(f"env.kind={env_cfg.kind!r} is not 'users' or 'fleet'")
+        sensor = REWARD_ANOMALIES[env_cfg.reward_anomaly](choose_anomalous(num, anomaly_ratio, seed=seed), strength)
+        return make_fleet(env_cfg.body, num_systems=num, anomaly_ratio=0.0, num_probe=num_probe,
+                          horizon=env_cfg.horizon, obs_noise=env_cfg.obs_noise, seed=seed, reward_anomaly=sensor)
 
     def train_fleet(seed):  # normal systems only: training never sees an anomaly
         return systems(cfg.train.num_systems, 0.0, cfg.anomaly.strengths[0], seed, num_probe=cfg.train.batch_size)
 
-    probe_spec = train_fleet(cfg.seed)
+    try:  # the first fleet built: a missing model file is named before anything trains
+        probe_spec = train_fleet(cfg.seed)
+    except FileNotFoundError as e:
+        raise ConfigError(f"env.weights_dir={env_cfg.get('weights_dir')}: {e}") from e
     obs_dim, action_dim = probe_spec.observation_spec[keys.OBS].shape[-1], probe_spec.action_spec.shape[-1]
     T = env_cfg.horizon
 
@@ -66,11 +102,9 @@ def main(cfg: DictConfig) -> None:
                            embed_dim=cfg.model.embed_dim)
         if cfg.sen.target == "embedding":
             sen = SENLoss(pi, enc, form=cfg.sen.form, relative_eps=cfg.sen.relative_eps)
-        elif cfg.sen.target == "reward":
+        else:  # reward
             sen = SENLoss(pi, TensorDictSequential(enc, dec), form=cfg.sen.form, embedding_key=keys.REWARD_PRED,
                           relative_eps=cfg.sen.relative_eps)
-        else:
-            raise ValueError(f"sen.target={cfg.sen.target!r} is not 'embedding' or 'reward'")
         collect = pi  # what probes the training fleet: pi, plus Gaussian exploration noise if asked
         if cfg.train.explore_std > 0:  # off at test: evaluation probes deterministically
             collect = TensorDictSequential(pi, AdditiveGaussianModule(

@@ -12,20 +12,59 @@ component by changing the line that builds it.
 import hydra
 from omegaconf import DictConfig
 
-from components.encoders import make_decoder, make_encoder
+from components.detectors import DETECTORS
+from components.encoders import ENCODERS, make_decoder, make_encoder
 from components.policies import make_policy
+from intersad.bodies import MASS_MODES, RESETS
+from intersad.config import (
+    ConfigError,
+    batch_fits_fleet,
+    boolean,
+    choice,
+    enough_test_anomalies,
+    integer,
+    interval,
+    number,
+    one_line_errors,
+    optional,
+    recipe_rules,
+    subset,
+    validate,
+)
 from intersad.ddpg import train_ddpg
 from intersad.evaluation import Method, evaluate, random_probing, response_spread, tables
-from intersad.fleet import make_fleet
+from intersad.fleet import BACKENDS, make_fleet
 from intersad.keys import OBS
-from intersad.losses import ReconstructionLoss, SENLoss
-from intersad.pipeline import Run, variants
+from intersad.losses import SEN_FORMS, ReconstructionLoss, SENLoss
+from intersad.pipeline import ABLATIONS, Run, variants
 from intersad.replay import make_trajectory_buffer
 from intersad.sensitivity import KINDS, PerturbationRanges, SensitivityProxy
 
+# What each config key may be; checked before anything is built (intersad/config.py).
+RULES = {
+    **recipe_rules(detectors=DETECTORS, encoders=ENCODERS, features=("state", "trajectory")),
+    "test.feature": choice("state", "trajectory", why="InterSAD-T's probe is an open-loop sequence, no encoder"),
+    "env.mass": choice(*MASS_MODES), "env.reset": choice(*RESETS), "env.backend": choice(*BACKENDS),
+    "env.horizon": integer(min=1), "env.tolerance": number(min=0, max=1, open_max=True),
+    "env.obs_noise": number(min=0), "env.control_timestep": optional(number(min=0, open_min=True)),
+    "train.contamination": number(min=0, max=1, open_max=True),
+    "search.initial": integer(min=1), "search.generations": integer(min=0), "search.population": integer(min=1),
+    "search.elites": integer(min=1), "search.mutation_std": number(min=0, open_min=True),
+    "proxy.num_normal": integer(min=2), "proxy.per_group": integer(min=1), "proxy.draws": integer(min=1),
+    **{f"proxy.{kind}": optional(interval) for kind in KINDS},
+    "proxy.detectors": subset(*DETECTORS, min_len=1), "proxy.seed_offset": integer(min=0),
+    "sen.form": choice(*SEN_FORMS), "model.normalize_obs": boolean,
+    "baselines.random": boolean, "baselines.paper_loop": boolean, "baselines.ddpg": boolean,
+    "baselines.ablations": subset(*ABLATIONS), "baselines.ddpg_iterations": integer(min=1),
+    "baselines.ddpg_updates": integer(min=0), "baselines.ddpg_checkpoint_every": integer(min=1),
+}
+CHECKS = (enough_test_anomalies, batch_fits_fleet)
+
 
 @hydra.main(config_path="config/intersad_t", config_name="config", version_base=None)
+@one_line_errors
 def main(cfg: DictConfig) -> None:
+    validate(cfg, RULES, CHECKS)
     run = Run(cfg, kind=cfg.body.name, exp_name=f"intersad_t-{cfg.body.name}")
 
     # Fleets: the training fleet is probed B systems at a time; each test repeat is a new fleet.
@@ -41,7 +80,10 @@ def main(cfg: DictConfig) -> None:
     # the probes trained once); a defect the body cannot take is refused here, before any training.
     test_defects = list(cfg.test.defects) if cfg.test.defects else [cfg.env.defect]
     for defect in test_defects:
-        make_fleet(**{**cfg.env, "defect": defect}, num_systems=1, anomaly_ratio=0.0)
+        try:
+            make_fleet(**{**cfg.env, "defect": defect}, num_systems=1, anomaly_ratio=0.0)
+        except ValueError as e:  # DefectError included
+            raise ConfigError(f"{'test.defects' if cfg.test.defects else 'env.defect'}={defect}: {e}") from e
 
     probe_spec = train_fleet(cfg.seed)
     obs_dim, action_dim = probe_spec.observation_spec[OBS].shape[-1], probe_spec.action_spec.shape[-1]
@@ -57,9 +99,6 @@ def main(cfg: DictConfig) -> None:
     # The sensitivity proxy InterSAD-T's probe search maximises: nominal bodies and randomly perturbed
     # ones (never a test defect), probed under the test protocol's physics and noise.
     detector, feature = cfg.test.detector, cfg.test.feature
-    if feature not in ("state", "trajectory"):  # refused before anything trains
-        raise ValueError(f"test.feature={feature!r}: InterSAD-T's probe is an open-loop sequence with no encoder, "
-                         f"scored on 'state' or 'trajectory'")
     protocol = {k: cfg.env[k] for k in ("obs_noise", "control_timestep", "reset", "mass", "horizon", "backend")}
     p = cfg.proxy
     ranges = PerturbationRanges(**{k: (None if p[k] is None else tuple(p[k])) for k in KINDS})
@@ -104,13 +143,10 @@ def main(cfg: DictConfig) -> None:
             )
             methods.append(Method(variant.name, pi, detector, feature, encoder=enc, seed=seed))
         if cfg.baselines.ddpg:
-            ddpg_actor = run.cached_policy(
-                "DDPG", policy(), lambda actor: train_ddpg(train_fleet(seed), actor,
-                                                           iterations=cfg.baselines.ddpg_iterations,
-                                                           updates_per_iteration=cfg.baselines.ddpg_updates,
-                                                           seed=seed, progress=run.progress),
-                seed=seed,
-            )
+            ddpg_actor = train_ddpg(train_fleet(seed), policy(), iterations=cfg.baselines.ddpg_iterations,
+                                    updates_per_iteration=cfg.baselines.ddpg_updates, seed=seed,
+                                    progress=run.progress, checkpointer=run.checkpointer("DDPG", seed),
+                                    checkpoint_every=cfg.baselines.ddpg_checkpoint_every)
             methods.append(Method("DDPG-iForest", ddpg_actor, "iforest", "state", seed=seed))
     if cfg.baselines.random:
         methods += random_probing("RS", cfg.env.horizon, action_dim, "state")

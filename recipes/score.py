@@ -2,17 +2,26 @@
 
     python recipes/score.py runs/intersad_t/cheetah-.../checkpoints/intersad_t/seed0/checkpoint.pt
     python recipes/score.py CKPT --systems 500 --anomaly-ratio 0.05 --seed 7 --detector lof
+    python recipes/score.py CKPT --set env.weights_dir=/data/virtualtaobao   # any stored setting
 
 Builds a fleet of the kind the checkpoint was trained on (its stored config), probes every
 system once with the trained policy, scores the checkpoint's feature, and prints ROC-AUC / AP
-against the fleet's hidden labels plus the ten most anomalous systems.
+against the fleet's hidden labels plus the ten most anomalous systems. A relative path in the
+stored config (``env.weights_dir``) is read from the directory the run was started in.
+A bad checkpoint or option prints one line (``error: ...``) and exits with status 2.
 """
 
 import argparse
+import sys
+from pathlib import Path
+
+import numpy as np
+from omegaconf import OmegaConf
 
 from components.users import make_users
 from intersad.checkpoint import load_checkpoint
-from intersad.evaluation import Method, probe, score
+from intersad.config import ConfigError
+from intersad.evaluation import Method, probe, score, unstable_systems
 from intersad.fleet import make_fleet
 from intersad.metrics import detection_metrics
 
@@ -29,7 +38,32 @@ def make_systems(config: dict, num: int, anomaly_ratio: float, seed: int):
     raise ValueError(f"scoring a checkpoint of env.kind={env['kind']!r} is not supported; build its fleet yourself")
 
 
+def started_in(checkpoint: Path, run_dir: str) -> Path | None:
+    """The directory the run was started in: its run directory less the relative ``run_dir`` it was given."""
+    run = next((p.parent for p in checkpoint.resolve().parents if p.name == "checkpoints"), None)
+    rel = Path(run_dir)
+    if run is None or rel.is_absolute() or run.parts[-len(rel.parts):] != rel.parts:
+        return None
+    return run.parents[len(rel.parts) - 1]
+
+
+def resolve_paths(config: dict, base: Path | None) -> dict:
+    """``env.weights_dir`` made absolute against ``base`` (the directory the run started in)."""
+    weights = config["env"].get("weights_dir")
+    if base is not None and weights and not Path(weights).is_absolute():
+        config["env"]["weights_dir"] = str(base / weights)
+    return config
+
+
 def main(argv=None) -> dict:
+    try:
+        return _main(argv)
+    except (ConfigError, FileNotFoundError) as e:
+        print(f"error: {e}", file=sys.stderr)
+        sys.exit(2)
+
+
+def _main(argv=None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("checkpoint")
     parser.add_argument("--systems", type=int, default=1000)
@@ -38,12 +72,23 @@ def main(argv=None) -> dict:
     parser.add_argument("--detector", default=None,
                         help="default: the one the checkpoint chose, else the run's test detector")
     parser.add_argument("--feature", default=None, help="default: the run's test feature")
+    parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                        help="override a stored setting, e.g. env.weights_dir=DIR (repeatable)")
     args = parser.parse_args(argv)
+    if args.anomaly_ratio is not None and not 0 < args.anomaly_ratio < 1:
+        parser.error(f"--anomaly-ratio={args.anomaly_ratio}: must be in (0, 1) (ROC-AUC needs both classes)")
+    if args.systems < 2:
+        parser.error(f"--systems={args.systems}: must be >= 2")
 
     state = load_checkpoint(args.checkpoint)
-    config, modules = state["config"], state["modules"]
-    test = config["test"]
-    fleet = make_systems(config, args.systems, args.anomaly_ratio or test["anomaly_ratio"], args.seed)
+    config = resolve_paths(state["config"], started_in(Path(args.checkpoint), state["config"].get("run_dir", "")))
+    try:
+        config = OmegaConf.to_container(OmegaConf.merge(config, OmegaConf.from_dotlist(args.set)))
+    except Exception as e:  # a malformed KEY=VALUE
+        raise ConfigError(f"--set {args.set}: {e}") from e
+    modules, test = state["modules"], config["test"]
+    ratio = test["anomaly_ratio"] if args.anomaly_ratio is None else args.anomaly_ratio
+    fleet = make_systems(config, args.systems, ratio, args.seed)
     encoder = getattr(modules.get("model_loss"), "encoder", None)  # a searched probe has no encoder
     detector = args.detector or state["extra"].get("detector") or test["detector"]  # a search chose its own
     method = Method("checkpoint", modules["policy"], detector,
@@ -54,6 +99,9 @@ def main(argv=None) -> dict:
     print(f"{state['body']}: {args.systems} systems, checkpoint at iteration {state['iteration']}")
     print(" ".join(f"{k}={v:.3f}" for k, v in metrics.items()))
     print("most anomalous systems:", scores.argsort()[::-1][:10].tolist())
+    unstable = np.flatnonzero(unstable_systems(td)).tolist()
+    if unstable:
+        print(f"unstable while probed (ranked first): {len(unstable)} systems {unstable[:20]}")
     return metrics
 
 

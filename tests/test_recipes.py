@@ -183,5 +183,5 @@ def test_a_feature_the_searched_probe_cannot_give_is_refused_before_training(tmp
     proc = subprocess.run([sys.executable, str(ROOT / "recipes" / "intersad_t.py"), "preset=smoke",
                            f"run_dir={tmp_path}", "test.feature=embedding"], capture_output=True, text=True,
                           timeout=120, cwd=ROOT)
-    assert proc.returncode != 0 and "test.feature='embedding'" in proc.stderr, proc.stderr[-2000:]
+    assert proc.returncode == 2 and "test.feature=embedding: must be one of" in proc.stderr, proc.stderr[-2000:]
     assert not (tmp_path / "checkpoints").exists()

@@ -86,6 +86,7 @@ baselines:
   ddpg: true
   ddpg_iterations: ${body.ddpg_iterations}  # B*T frames each
   ddpg_updates: 100    # gradient steps per iteration (Lillicrap's one per frame is ~10x slower here)
+  ddpg_checkpoint_every: 10  # DDPG iterations between checkpoints (a killed run resumes from the last)
 
 logger:
   backend: wandb       # wandb | csv | none

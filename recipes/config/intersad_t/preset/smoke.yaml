@@ -13,6 +13,7 @@ test:
 baselines:
   ddpg_iterations: 3
   ddpg_updates: 5
+  ddpg_checkpoint_every: 1
 logger:
   backend: csv
 progress: false

@@ -1,0 +1,98 @@
+"""Run a recipe that kills itself (SIGKILL, as ``kill -9`` or a power cut) at one chosen instant.
+
+    python tests/faults.py POINT N recipes/intersad_t.py preset=smoke run_dir=DIR ...
+
+The N-th time the process reaches POINT, it dies:
+
+- ``step``: right after an optimiser step (training of the paper loop, its ablations and DDPG);
+- ``objective``: as the probe search starts scoring a candidate;
+- ``probe``: as the evaluation starts probing a test fleet;
+- ``replace``: just before a file is renamed into place (a checkpoint, a search state, a
+  ``config.json``): everything of that write is on disk except the rename;
+- ``save``: half-way through writing a ``torch.save`` file (a truncated temporary file is left);
+- ``dump``: right after the replay buffer's storage metadata is dumped, before its checkpoint.
+
+Used by ``tests/test_reliability.py``; nothing here is imported by the package.
+"""
+
+import io
+import os
+import runpy
+import signal
+import sys
+
+
+def _die():
+    sys.stdout.flush()
+    os.kill(os.getpid(), signal.SIGKILL)
+
+
+def _on_call(owner, name: str, n: int, after: bool = False) -> None:
+    original, calls = getattr(owner, name), [0]
+
+    def wrapper(*args, **kwargs):
+        calls[0] += 1
+        if calls[0] == n and not after:
+            _die()
+        out = original(*args, **kwargs)
+        if calls[0] == n:
+            _die()
+        return out
+
+    setattr(owner, name, wrapper)
+
+
+def _half_save(n: int) -> None:
+    import torch
+
+    original, calls = torch.save, [0]
+
+    def save(obj, f, *args, **kwargs):
+        calls[0] += 1
+        if calls[0] != n:
+            return original(obj, f, *args, **kwargs)
+        buffer = io.BytesIO()
+        original(obj, buffer, *args, **kwargs)
+        data = buffer.getvalue()[: len(buffer.getvalue()) // 2]
+        if hasattr(f, "write"):
+            f.write(data)
+            f.flush()
+        else:
+            with open(f, "wb") as out:
+                out.write(data)
+        _die()
+
+    torch.save = save
+
+
+def install(point: str, n: int) -> None:
+    if point == "step":
+        import torch
+
+        _on_call(torch.optim.Adam, "step", n, after=True)
+    elif point == "objective":
+        from intersad.sensitivity import SensitivityProxy
+
+        _on_call(SensitivityProxy, "__call__", n)
+    elif point == "probe":
+        import intersad.evaluation
+
+        _on_call(intersad.evaluation, "probe", n)
+    elif point == "replace":
+        _on_call(os, "replace", n)
+    elif point == "save":
+        _half_save(n)
+    elif point == "dump":
+        from torchrl.data import TensorDictReplayBuffer
+
+        _on_call(TensorDictReplayBuffer, "dumps", n, after=True)
+    else:
+        raise SystemExit(f"unknown point {point!r}")
+
+
+if __name__ == "__main__":
+    point, n, recipe, *overrides = sys.argv[1:]
+    install(point, int(n))
+    sys.argv = [recipe, *overrides]
+    sys.path.insert(0, os.path.dirname(os.path.abspath(recipe)))
+    runpy.run_path(recipe, run_name="__main__")

@@ -1,0 +1,216 @@
+"""A run survives anything: a kill at any instant, a bad config, a damaged file, a diverging body."""
+
+import importlib.util
+import json
+import os
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+from hydra import compose, initialize_config_dir
+
+from intersad.checkpoint import CheckpointError, load_checkpoint
+from intersad.config import ConfigError, validate
+from intersad.pipeline import config_changes
+
+ROOT = Path(__file__).resolve().parents[1]
+ENV = {**os.environ, "PYTHONWARNINGS": "ignore"}
+# Small InterSAD-T runs with every kind of state: a search, the paper loop with a replay buffer,
+# its w/o ERM ablation, DDPG, CSV logs. The buffer is read in place on a resume, or (capacity 200 <
+# 20 iterations x 16 trajectories) it wraps around and is restored from the checkpoint's copy.
+SMALL_RUN = ["preset=smoke", "baselines.random=false", "baselines.ablations=[erm]", "test.repeats=2"]
+CRASH_RUNS = {"in-place replay": SMALL_RUN, "wrapping replay": [*SMALL_RUN, "replay.capacity=200"]}
+# (point, n): where each successive process of the interrupted run dies (tests/faults.py)
+KILLS = {
+    "in-place replay": [("objective", 3), ("replace", 3), ("save", 2), ("step", 3), ("step", 24), ("dump", 1),
+                        ("step", 30), ("probe", 2)],
+    # step#27 and step#12: the paper loop killed at iteration ~16, after the buffer wrapped over slots
+    # its checkpoint at 10 still holds (from scratch: 5 warm-up iterations of 1 step, then 2 per iteration)
+    "wrapping replay": [("objective", 5), ("save", 1), ("step", 27), ("step", 12), ("replace", 2), ("step", 40),
+                        ("step", 5), ("probe", 5), ("probe", 1)],
+}
+
+
+def _recipe(name):
+    spec = importlib.util.spec_from_file_location(f"recipe_{name}", ROOT / "recipes" / f"{name}.py")
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module
+
+
+def _compose(recipe, overrides):
+    with initialize_config_dir(str(ROOT / "recipes" / "config" / recipe), version_base=None):
+        return compose("config", overrides=["preset=smoke", "run_dir=/nonexistent", *overrides])
+
+
+# (recipe, override, what the one-line error must say)
+BAD = [
+    ("intersad_t", "train.batch_size=0", "train.batch_size=0: must be an int >= 2"),
+    ("intersad_t", "train.batch_size=64", "train.batch_size=64: must be <= train.num_systems=40"),
+    ("intersad_t", "train.iterations=0", "train.iterations=0: must be an int >= 1"),
+    ("intersad_t", "train.lr_model=-1", "train.lr_model=-1: must be a finite number > 0"),
+    ("intersad_t", "train.seeds=0", "train.seeds=0: must be a count >= 1"),
+    ("intersad_t", "train.seeds=[1,1]", "train.seeds=[1, 1]: must be a count >= 1 or a non-empty list of distinct"),
+    ("intersad_t", "train.contamination=1.0", "train.contamination=1.0: must be a finite number >= 0 and < 1"),
+    ("intersad_t", "test.anomaly_ratio=1.5", "test.anomaly_ratio=1.5: must be a finite number > 0 and < 1"),
+    ("intersad_t", "test.repeats=0", "test.repeats=0: must be an int >= 1"),
+    ("intersad_t", "test.num_systems=0", "test.num_systems=0: must be an int >= 2"),
+    ("intersad_t", "test.num_systems=5", "test.num_systems=5 with test.anomaly_ratio=0.1: 0 anomalous systems"),
+    ("intersad_t", "test.detector=bogus", "test.detector=bogus: must be one of ['iforest', 'lof', 'ocsvm']"),
+    ("intersad_t", "test.feature=bogus", "test.feature=bogus: must be one of ['state', 'trajectory']"),
+    ("intersad_t", "test.feature=embedding", "test.feature=embedding: must be one of ['state', 'trajectory']"),
+    ("intersad_t", "env.horizon=0", "env.horizon=0: must be an int >= 1"),
+    ("intersad_t", "env.reset=random", "env.reset=random: must be one of ['paper', 'dm_control']"),
+    ("intersad_t", "env.obs_noise=-0.1", "env.obs_noise=-0.1: must be a finite number >= 0"),
+    ("intersad_t", "env.backend=gpu", "env.backend=gpu: must be one of ['fast', 'reference']"),
+    ("intersad_t", "model.encoder=rnn", "model.encoder=rnn: must be one of"),
+    ("intersad_t", "model.hidden=0", "model.hidden=0: must be an int >= 1"),
+    ("intersad_t", "search.elites=0", "search.elites=0: must be an int >= 1"),
+    ("intersad_t", "search.mutation_std=0", "search.mutation_std=0: must be a finite number > 0"),
+    ("intersad_t", "proxy.radius=[1.1,0.9]", "proxy.radius=[1.1, 0.9]: must be [low, high]"),
+    ("intersad_t", "proxy.detectors=[]", "proxy.detectors=[]: must be a list of at least 1 entries"),
+    ("intersad_t", "sen.form=l1", "sen.form=l1: must be one of ['norm', 'variance', 'relative']"),
+    ("intersad_t", "baselines.ablations=[dropout]", "baselines.ablations=[dropout]: must be a list of entries"),
+    ("intersad_t", "baselines.ddpg=maybe", "baselines.ddpg=maybe: must be true or false"),
+    ("intersad_t", "replay.capacity=0", "replay.capacity=0: must be an int >= 1"),
+    ("intersad_t", "logger.backend=tensorboard", "logger.backend=tensorboard: must be one of ['wandb', 'csv'"),
+    ("intersad_t", "torch_threads=0", "torch_threads=0: must be an int >= 1"),
+    ("intersad_r", "train.batch_size=1", "train.batch_size=1: must be an int >= 2"),
+    ("intersad_r", "sen.target=x", "sen.target=x: must be one of ['reward', 'embedding']"),
+    ("intersad_r", "anomaly.strengths=[]", "anomaly.strengths=[]: must be a list of at least 1 finite number"),
+    ("intersad_r", "test.anomaly_ratio=0.001", "test.num_systems=300 with test.anomaly_ratio=0.001: 0 anomalous"),
+    ("intersad_r", "env=virtualtaobao", "env.weights_dir: must be given"),
+    ("intersad_r", "env=cheetah_reward env.reward_anomaly=offset", "env.reward_anomaly=offset: must be one of"),
+]
+
+
+@pytest.mark.parametrize("recipe,override,message", BAD, ids=[b[1] for b in BAD])
+def test_every_bad_config_value_is_refused_naming_its_key(recipe, override, message):
+    module = _recipe(recipe)
+    cfg = _compose(recipe, override.split())
+    with pytest.raises(ConfigError) as error:
+        validate(cfg, module.RULES, module.CHECKS)
+    assert str(error.value).startswith(message), str(error.value)
+
+
+@pytest.mark.parametrize("recipe", ["intersad_t", "intersad_r"])
+def test_the_shipped_configs_pass_validation(recipe):
+    module = _recipe(recipe)
+    for preset in ("smoke", "full"):
+        validate(_compose(recipe, [f"preset={preset}"]), module.RULES, module.CHECKS)
+
+
+def _run(recipe, *args, faults=None):
+    cmd = [sys.executable, str(ROOT / "recipes" / f"{recipe}.py"), *args]
+    if faults is not None:
+        cmd = [sys.executable, str(ROOT / "tests" / "faults.py"), *faults, str(ROOT / "recipes" / f"{recipe}.py"),
+               *args]
+    return subprocess.Popen(cmd, cwd=ROOT, env=ENV, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+
+
+def _one_line_error(proc, run_dir):
+    out, err = proc.communicate(timeout=300)
+    errors = [line for line in err.splitlines() if line.startswith("error: ")]
+    assert proc.returncode == 2, err[-3000:]
+    assert len(errors) == 1 and "Traceback" not in err, err[-3000:]
+    assert not (run_dir / "checkpoints").exists()  # refused before anything trained
+    return errors[0]
+
+
+def test_a_config_error_is_one_line_and_status_2_before_anything_trains(tmp_path):
+    cases = [("intersad_t", ["train.batch_size=0"], "error: train.batch_size=0: must be an int >= 2"),
+             ("intersad_t", ["env.defect=thick_walker"], "error: env.defect=thick_walker: defect 'thick_walker' on"),
+             ("intersad_t", ["test.defects=[thick_cheetah,damped_knees_walker]"], "no joint named"),
+             ("intersad_r", ["sen.target=x"], "error: sen.target=x: must be one of")]
+    procs = [(_run(recipe, "preset=smoke", f"run_dir={tmp_path / str(i)}", *args), tmp_path / str(i), message)
+             for i, (recipe, args, message) in enumerate(cases)]
+    for proc, run_dir, message in procs:
+        assert message in _one_line_error(proc, run_dir)
+
+
+def test_resume_config_changes_ignore_what_cannot_change_results():
+    old = {"seed": 0, "train": {"seeds": 1, "batch_size": 32, "log_every": 10}, "model": {"hidden": 32},
+           "test": {"repeats": 5}, "progress": True}
+    new = {"seed": 1, "train": {"seeds": 4, "batch_size": 32, "log_every": 1}, "model": {"hidden": 64},
+           "test": {"repeats": 10}, "progress": False}
+    assert config_changes(old, new) == ["model.hidden: 32 -> 64"]
+    assert config_changes(old, {**old, "env": {"defect": "x"}}) == ["env.defect: <unset> -> x"]
+
+
+# ------------------------------------------------------------------------------------------ files
+def test_a_truncated_or_foreign_checkpoint_is_one_line_naming_the_path(tmp_path):
+    bad = tmp_path / "checkpoint.pt"
+    bad.write_bytes(b"PK\x03\x04 not really a checkpoint")
+    with pytest.raises(CheckpointError, match=f"{bad}: unreadable"):
+        load_checkpoint(bad)
+    import torch
+
+    torch.save({"weight": torch.zeros(2)}, bad)
+    with pytest.raises(CheckpointError, match=f"{bad}: not an InterSAD method checkpoint"):
+        load_checkpoint(bad)
+    with pytest.raises(CheckpointError, match="no checkpoint file"):
+        load_checkpoint(tmp_path / "missing.pt")
+    proc = subprocess.run([sys.executable, str(ROOT / "recipes" / "score.py"), str(bad)], capture_output=True,
+                          text=True, cwd=ROOT, env=ENV, timeout=120)
+    assert proc.returncode == 2 and proc.stderr.strip().splitlines()[-1].startswith(f"error: {bad}: not an InterSAD")
+
+
+# ---------------------------------------------------------------------------------------- crashes
+def _results(run_dir):
+    payload = json.loads((run_dir / "results.json").read_text())
+    payload["config"].pop("run_dir")
+    return payload
+
+
+def _logs(run_dir):
+    return {str(p.relative_to(run_dir / "logs")).split("/", 1)[1]: p.read_text()
+            for p in sorted((run_dir / "logs").rglob("*.csv"))}
+
+
+@pytest.fixture(scope="module")
+def finished_runs(tmp_path_factory):
+    """The uninterrupted runs, started at once beside the interrupted ones the crash test drives."""
+    dirs = {name: tmp_path_factory.mktemp("uninterrupted") for name in CRASH_RUNS}
+    return {name: (dirs[name], _run("intersad_t", *CRASH_RUNS[name], f"run_dir={dirs[name]}")) for name in CRASH_RUNS}
+
+
+def _finished(finished_runs, name):
+    run_dir, proc = finished_runs[name]
+    _, err = proc.communicate(timeout=300)
+    assert proc.returncode == 0, err[-3000:]
+    return run_dir
+
+
+@pytest.mark.crash
+@pytest.mark.parametrize("name", list(CRASH_RUNS))
+def test_a_run_killed_at_any_instant_resumes_to_the_same_results(tmp_path, finished_runs, name):
+    killed = []
+    for point, n in KILLS[name]:
+        proc = _run("intersad_t", *CRASH_RUNS[name], f"run_dir={tmp_path}", faults=[point, str(n)])
+        _, err = proc.communicate(timeout=300)
+        assert proc.returncode in (-9, 0), err[-3000:]
+        if proc.returncode == -9:
+            killed.append(f"{point}#{n}")
+    proc = _run("intersad_t", *CRASH_RUNS[name], f"run_dir={tmp_path}")
+    _, err = proc.communicate(timeout=300)
+    assert proc.returncode == 0, err[-3000:]
+    reference = _finished(finished_runs, name)
+    print(f"\n{name}: kill points tried {len(KILLS[name])}, killed there {len(killed)}: {', '.join(killed)}")
+    assert len(killed) == len(KILLS[name]), killed  # every point was reached, and the process died there
+    assert _results(tmp_path) == _results(reference)
+    assert _logs(tmp_path) == _logs(reference)
+
+
+@pytest.mark.crash
+def test_a_resume_with_other_settings_is_refused_listing_them(finished_runs):
+    run_dir = _finished(finished_runs, "in-place replay")
+    line = _one_line_error_after_training(_run("intersad_t", *SMALL_RUN, f"run_dir={run_dir}", "model.hidden=64"))
+    assert "model.hidden: 32 -> 64" in line and str(run_dir) in line, line
+
+
+def _one_line_error_after_training(proc):
+    _, err = proc.communicate(timeout=300)
+    errors = [line for line in err.splitlines() if line.startswith("error: ")]
+    assert proc.returncode == 2 and len(errors) == 1 and "Traceback" not in err, err[-3000:]
+    return errors[0]
