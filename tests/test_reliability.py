@@ -7,8 +7,11 @@ import subprocess
 import sys
 from pathlib import Path
 
+import hypothesis.strategies as st
+import numpy as np
 import pytest
 from hydra import compose, initialize_config_dir
+from hypothesis import given
 
 from intersad.checkpoint import CheckpointError, load_checkpoint
 from intersad.config import ConfigError, validate
@@ -214,3 +217,60 @@ def _one_line_error_after_training(proc):
     errors = [line for line in err.splitlines() if line.startswith("error: ")]
     assert proc.returncode == 2 and len(errors) == 1 and "Traceback" not in err, err[-3000:]
     return errors[0]
+
+
+# --------------------------------------------------------------------------------- diverging bodies
+class _Backwards:
+    """A detector that ranks the stranger a system looks the lower (PyOD contract)."""
+
+    def fit(self, x):
+        from sklearn.ensemble import IsolationForest
+
+        self.decision_scores_ = IsolationForest(random_state=0).fit(x).score_samples(x)  # higher = more normal
+        return self
+
+
+def test_systems_that_diverge_are_ranked_first_by_every_method_and_counted():
+    from components.policies import SharedRandomSequence
+    from intersad.defects import Defect, joint_damping
+    from intersad.evaluation import Method, evaluate, tables
+    from intersad.fleet import make_fleet
+
+    unstable_knee = Defect(joint_damping(["bthigh"], value=-1e4), name="negative_damping")
+    methods = [Method(name, lambda r: SharedRandomSequence(10, 6, seed=r), detector, "state")
+               for name, detector in (("iforest", "iforest"), ("lof", "lof"), ("backwards", _Backwards()))]
+    with pytest.warns(UserWarning, match="went unstable"):
+        results = evaluate(methods, lambda s: make_fleet("cheetah", num_systems=40, anomaly_ratio=0.25,
+                                                         defect=unstable_knee, obs_noise=0.02, seed=s),
+                           repeats=2, seed=0, progress=False)
+    table = tables(results, methods)["methods"]
+    for name, r in results.items():
+        labels, scores = r["labels"], r["scores"]
+        assert sorted(r["unstable"][0]) == np.flatnonzero(labels).tolist(), name  # the defective ones diverged
+        assert scores[labels].min() > scores[~labels].max(), name  # all ranked above every stable system
+        assert r["summary"]["roc_auc_mean"] == 1.0, name
+        assert table[name]["unstable"] == 2 * 10, name  # 10 per fleet, 2 fleets
+
+
+@given(st.lists(st.floats(-1e6, 1e6), min_size=2, max_size=30), st.data())
+def test_unstable_first_lifts_exactly_the_unstable_above_the_rest_keeping_their_order(scores, data):
+    from intersad.evaluation import unstable_first
+
+    scores = np.array(scores)
+    unstable = np.array(data.draw(st.lists(st.booleans(), min_size=len(scores), max_size=len(scores))))
+    out = unstable_first(scores, unstable)
+    np.testing.assert_array_equal(out[~unstable], scores[~unstable])  # stable scores untouched
+    if unstable.any() and (~unstable).any():
+        assert out[unstable].min() > out[~unstable].max()
+    order = np.argsort(scores[unstable], kind="stable")
+    assert (np.diff(out[unstable][order]) >= 0).all()  # the unstable keep their own order
+
+
+# ------------------------------------------------------------------------------------ stored paths
+def test_a_relative_stored_path_is_read_from_where_the_run_started(tmp_path):
+    score = _recipe("score")
+    checkpoint = tmp_path / "runs" / "r1" / "checkpoints" / "intersad_r" / "seed0" / "checkpoint.pt"
+    assert score.started_in(checkpoint, "runs/r1") == tmp_path.resolve()
+    assert score.started_in(checkpoint, "/abs/r1") is None  # an absolute run_dir says nothing
+    config = score.resolve_paths({"env": {"weights_dir": "data/vt"}}, tmp_path)
+    assert config["env"]["weights_dir"] == str(tmp_path / "data" / "vt")
