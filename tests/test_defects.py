@@ -234,6 +234,9 @@ _GOOD = {"kind": "joint", "field": "damping", "names": ["bshin"], "add": 1.0}
     ({k: v for k, v in _GOOD.items() if k != "field"}, "field", "missing"),
     ({k: v for k, v in _GOOD.items() if k != "names"}, "names", "missing"),
     ({**_GOOD, "names": []}, "names", "non-empty list"),
+    ({**_GOOD, "names": ""}, "names", "non-empty list"),
+    ({**_GOOD, "names": ["bshin", ""]}, "names", "non-empty list"),
+    ({**_GOOD, "names": ["bshin", 3]}, "names", "non-empty list"),
     ({**_GOOD, "scale": 2.0}, "add/scale", "exactly one of value, add, scale"),
     ({k: v for k, v in _GOOD.items() if k != "add"}, "value/add/scale", "exactly one of value, add, scale"),
     ({**_GOOD, "add": "1.0"}, "add", "finite number"),
@@ -251,8 +254,12 @@ def test_bad_config_entry_names_entry_and_field(entry, field, message):
 def test_bad_config_mapping_is_refused():
     with pytest.raises(DefectError, match=r"field 'kind': unknown key.*put it in a list"):
         defect_from_config(_GOOD)
-    with pytest.raises(DefectError, match=r"field 'edits'"):
-        defect_from_config({"name": "x"})
+    for edits in (None, [], (), _GOOD, "edits"):  # missing, empty, not a list
+        with pytest.raises(DefectError, match=r"defect 'x', field 'edits'"):
+            defect_from_config({"name": "x", "edits": edits} if edits is not None else {"name": "x"})
+    for name in ("", 3, None):
+        with pytest.raises(DefectError, match=r"defect, field 'name'"):
+            defect_from_config({"name": name, "edits": [_GOOD]})
     with pytest.raises(DefectError, match=r"field 'mass'"):
         defect_from_config({"name": "x", "mass": "heavy", "edits": [_GOOD]})
     with pytest.raises(DefectError, match=r"defect entry 0: 0.5 is neither"):
@@ -427,3 +434,117 @@ def test_a_geom_edit_changes_only_its_named_geoms_and_their_bodies_mass(data, bo
         if name.startswith("geom_"):
             assert where <= ids, (name, sorted(where), names)
     assert changed.get("body_mass", set()) <= set(model0.geom_bodyid[sorted(ids)].tolist())
+
+
+# ---------------------------------------------------------------------------- edits on a tiny hand-written spec
+_TINY = """
+<mujoco><worldbody><body name="b"><joint name="j" type="hinge" damping="0.5"/>
+  <geom name="seg" type="capsule" fromto="0.1 0.2 0.3 0.5 -0.2 0.1" size="0.05" friction="0.7 0.02 0.001"/>
+  <geom name="rod" type="capsule" size="0.04 0.3" pos="0 0 1"/>
+</body></worldbody><actuator><motor name="m" joint="j" gear="30"/></actuator></mujoco>
+"""
+_SEG_A, _SEG_B = np.array([0.1, 0.2, 0.3]), np.array([0.5, -0.2, 0.1])  # |b - a| = 0.6: half-length 0.3
+
+
+def _tiny_spec():
+    return mujoco.MjSpec.from_string(_TINY)
+
+
+@pytest.mark.parametrize("op, number, expected", [("scale", 1.5, 0.45), ("add", 0.1, 0.4), ("value", 0.2, 0.2)])
+def test_fromto_capsule_length_edit_keeps_its_midpoint_and_axis(op, number, expected):
+    """A fromto capsule's half-length is |b - a| / 2; a length edit stretches the segment about its midpoint."""
+    spec = _tiny_spec()
+    Defect(geom_length("seg", **{op: number})).apply(spec)
+    a, b = np.asarray(spec.geom("seg").fromto[:3]), np.asarray(spec.geom("seg").fromto[3:])
+    assert np.linalg.norm(b - a) / 2 == pytest.approx(expected)
+    np.testing.assert_allclose((a + b) / 2, (_SEG_A + _SEG_B) / 2, atol=1e-12)
+    np.testing.assert_allclose((b - a) / np.linalg.norm(b - a), (_SEG_B - _SEG_A) / 0.6, atol=1e-12)
+    model = spec.compile()
+    assert model.geom_size[_geom(model, "seg"), 1] == pytest.approx(expected)
+    np.testing.assert_allclose(model.geom_pos[_geom(model, "seg")], (_SEG_A + _SEG_B) / 2, atol=1e-12)
+
+
+def test_size_capsule_length_edit_and_friction_edit_change_their_scalar():
+    spec = _tiny_spec()
+    Defect(geom_length("rod", add=0.1), geom_friction("seg", scale=2.0)).apply(spec)
+    assert spec.geom("rod").size[1] == pytest.approx(0.4)
+    np.testing.assert_allclose(spec.geom("seg").friction, [1.4, 0.02, 0.001])  # the sliding coefficient only
+
+
+@pytest.mark.parametrize("names", [[], (), [1], ["seg", 2]])
+def test_spec_edit_names_must_be_a_non_empty_sequence_of_strings(names):
+    with pytest.raises(DefectError, match="names"):
+        geom_radius(names, value=0.05)
+
+
+def test_reprs_show_the_operation_and_the_mass_given():
+    assert repr(geom_radius("seg", value=0.05)) == "geom_radius(['seg'], value=0.05)"
+    assert repr(joint_damping(["j", "k"], add=1.0)) == "joint_damping(['j', 'k'], add=1.0)"
+    assert repr(actuator_gear("m", scale=0.5)) == "actuator_gear(['m'], scale=0.5)"
+    edit = geom_radius("seg", value=0.05)
+    assert repr(Defect(edit, name="x")) == "Defect(geom_radius(['seg'], value=0.05), name='x')"
+    assert repr(Defect(edit, name="x", mass="density")) == (
+        "Defect(geom_radius(['seg'], value=0.05), name='x', mass='density')")
+
+
+def test_defect_equality_and_composition_keep_the_first_mass():
+    a, b = geom_radius("seg", value=0.05), joint_damping("j", add=1.0)
+    assert Defect(a, name="x") == Defect(a, name="x")
+    for other in (Defect(b, name="x"), Defect(a, name="y"), Defect(a, name="x", mass="density"),
+                  Defect(a, b, name="x")):
+        assert Defect(a, name="x") != other
+    assert Defect(a) != a and Defect(a) != "defect"
+    dense, kept = Defect(a, name="a", mass="density"), Defect(b, name="b", mass="settotalmass")
+    plain = Defect(b, name="b")
+    assert (dense + plain).mass == "density" and (plain + dense).mass == "density"
+    assert (dense + kept).mass == "density" and (kept + dense).mass == "settotalmass"
+    assert (Defect(a, name="a") + plain).mass is None
+    assert (dense + plain) == Defect(a, b, name="a+b", mass="density")
+
+
+class _FixedDraw:
+    """A stand-in ``np.random.Generator`` whose ``uniform`` returns a chosen draw and records its bounds."""
+
+    def __init__(self, draw):
+        self.draw, self.bounds = draw, []
+
+    def uniform(self, low, high):
+        self.bounds.append((low, high))
+        return self.draw
+
+
+@pytest.mark.parametrize("draw", [-0.3, 0.2])
+def test_perturb_multiplies_by_one_plus_the_draw(draw):
+    spec = _tiny_spec()
+    rng = _FixedDraw(draw)
+    Defect(geom_radius("seg", value=0.05), joint_damping("j", add=1.0)).perturb(spec, rng, 0.4)
+    assert rng.bounds == [(-0.4, 0.4), (-0.4, 0.4)]
+    assert spec.geom("seg").size[0] == pytest.approx(0.05 * (1 + draw))
+    assert spec.joint("j").damping[0] == pytest.approx(0.5 * (1 + draw))
+
+
+def test_perturb_spreads_within_tolerance_around_the_nominal():
+    rng, tolerance = np.random.default_rng(0), 0.5
+    ratios = []
+    for _ in range(200):
+        spec = _tiny_spec()
+        Defect(geom_radius("seg", scale=1.0), actuator_gear("m", scale=1.0)).perturb(spec, rng, tolerance)
+        ratios += [spec.geom("seg").size[0] / 0.05 - 1, spec.actuator("m").gear[0] / 30 - 1]
+    ratios = np.array(ratios)
+    assert np.all(np.abs(ratios) <= tolerance)
+    assert ratios.min() < -0.4 and ratios.max() > 0.4 and abs(ratios.mean()) < 0.05  # uniform over the band
+
+
+def test_config_interpolations_are_resolved():
+    from omegaconf import OmegaConf
+
+    cfg = OmegaConf.create({"factor": 0.8, "label": "worn", "defect": {"name": "${label}", "edits": [
+        {"kind": "actuator", "field": "gear", "names": ["bthigh"], "scale": "${factor}"}]}})
+    assert defect_from_config(cfg.defect) == Defect(actuator_gear("bthigh", scale=0.8), name="worn")
+
+
+def test_config_lists_take_defects_and_edits_as_they_are():
+    a, b = geom_radius("bshin", value=0.06), joint_damping("bshin", add=1.0)
+    parsed = defect_from_config([_GOOD, Defect(a, name="inner"), b])
+    assert parsed == Defect(joint_damping(["bshin"], add=1.0), a, b)
+    assert defect_from_config({"name": "x", "edits": [Defect(a), b]}) == Defect(a, b, name="x")

@@ -139,3 +139,14 @@ def test_summarize_uses_population_std():
     assert set(summary) == {"roc_auc_mean", "roc_auc_std", "average_precision_mean", "average_precision_std"}
     with pytest.raises(ValueError, match="repeat 1"):
         summarize([{"roc_auc": 0.8}, {"ap": 0.5}])
+
+
+def test_precision_at_n_accepts_1_to_all_systems():
+    labels = np.array([0, 0, 1, 0, 1, 0])
+    scores = np.array([0.1, 0.95, 0.9, 0.3, 0.2, 0.0])
+    assert precision_at_n(labels, scores, n=2) == precision_at_n(labels, scores) == 0.5  # n = number of anomalies
+    assert precision_at_n(labels, scores, n=1) == 0.0
+    assert precision_at_n(labels, scores, n=len(labels)) == pytest.approx(2 / 6)  # every system: the anomaly rate
+    for n in (0, len(labels) + 1):
+        with pytest.raises(ValueError, match=rf"n={n} must be in \[1, 6\]"):
+            precision_at_n(labels, scores, n=n)

@@ -9,7 +9,16 @@ from components.detectors import DETECTORS
 from components.policies import OpenLoopSequence, SharedRandomSequence
 from intersad import keys
 from intersad.defects import Defect, actuator_gear
-from intersad.evaluation import Method, evaluate, random_probing, score
+from intersad.evaluation import (
+    Method,
+    evaluate,
+    probe,
+    random_probing,
+    response_spread,
+    score,
+    tables,
+    unstable_systems,
+)
 from intersad.fleet import make_fleet
 
 HORIZON, OBS_DIM, ACTION_DIM = 4, 17, 6
@@ -77,3 +86,72 @@ def test_score_ranks_a_planted_outlier_first(detector):
     assert x.shape == (50, HORIZON * 3) and scores.shape == (50,)
     assert np.argmax(scores) == 17
 
+
+
+def test_trained_seeds_pool_into_one_row_and_tables_split_the_supplementary():
+    probe = OpenLoopSequence(torch.zeros(HORIZON, ACTION_DIM))
+    methods = [Method("T", probe, seed=0), Method("T", probe, seed=3), Method("plain", probe)]
+    methods += random_probing("RS", HORIZON, ACTION_DIM, "state")
+    assert [m.key for m in methods[:3]] == ["T [seed 0]", "T [seed 3]", "plain"]
+    results = evaluate(methods, _test_fleet(), repeats=2, progress=False)
+    pooled = results["T"]
+    assert [s["seed"] for s in pooled["per_seed"]] == [0, 3]
+    assert len(pooled["repeats"]) == 4 and len(pooled["unstable"]) == 4  # two repeats of each seed
+    assert pooled["summary"]["roc_auc_mean"] == pytest.approx(np.mean([r["roc_auc"] for r in pooled["repeats"]]))
+    assert "per_seed" not in results["plain"]
+    table = tables(results, methods)
+    assert set(table["methods"]) == {"T", "plain", "RS-iForest", "RS-LOF", "RS-OCSVM"}
+    assert set(table["supplementary"]) == {f"RS-{d} (per-system)" for d in ("iForest", "LOF", "OCSVM")}
+    for row, entry in zip(table["methods"]["T"]["per_seed"], pooled["per_seed"]):
+        assert type(row["seed"]) is int and row["seed"] == entry["seed"]
+        assert row["roc_auc_mean"] == pytest.approx(entry["roc_auc_mean"]) and type(row["roc_auc_mean"]) is float
+    assert table["methods"]["plain"]["unstable"] == 0 and "per_seed" not in table["methods"]["plain"]
+
+
+def test_evaluate_defaults_to_five_fleets_from_seed_0_and_refuses_no_repeats():
+    seen = []
+
+    def make(seed):
+        seen.append(seed)
+        return _test_fleet()(seed)
+
+    evaluate([Method("still", OpenLoopSequence(torch.zeros(HORIZON, ACTION_DIM)))], make, progress=False)
+    assert seen == [0, 1, 2, 3, 4]
+    with pytest.raises(ValueError, match="repeats must be >= 1"):
+        evaluate([], make, repeats=0, progress=False)
+    assert len(evaluate([], make, repeats=1, progress=False)) == 0
+
+
+def test_response_spread_is_the_across_system_variance_on_a_reseeded_fleet():
+    fleet, policy = _test_fleet()(0), SharedRandomSequence(HORIZON, ACTION_DIM, seed=1)
+    spread = response_spread(fleet, policy)
+    assert spread == response_spread(fleet, policy, seed=0)  # re-seeded: the same states every call
+    fleet.set_seed(0)
+    obs = probe(fleet, policy)[keys.OBS].double()
+    assert spread == pytest.approx(obs.var(0, unbiased=False).mean().item(), rel=1e-5)
+    scale = torch.full((OBS_DIM,), 2.0)
+    assert response_spread(fleet, policy, scale=scale) == pytest.approx(spread / 4, rel=1e-5)
+
+
+def test_unstable_systems_is_one_flag_per_system():
+    td = TensorDict({keys.OBS: torch.zeros(7, HORIZON, OBS_DIM)}, batch_size=[7, HORIZON])
+    assert unstable_systems(td).tolist() == [False] * 7  # no flag: nothing can diverge
+    flag = torch.zeros(7, HORIZON, 1, dtype=torch.bool)
+    flag[2, 1:] = True
+    td["next", keys.UNSTABLE] = flag
+    assert unstable_systems(td).tolist() == [i == 2 for i in range(7)]
+
+
+def test_a_one_step_probe_is_a_valid_protocol():
+    def make(seed):
+        return make_fleet("cheetah", num_systems=30, anomaly_ratio=0.2, defect=STRONG_MOTORS, horizon=1, seed=seed)
+
+    methods = [Method("one step", OpenLoopSequence(torch.ones(1, ACTION_DIM)), "iforest", "state")]
+    r = evaluate(methods, make, repeats=1, progress=False)["one step"]
+    assert r["labels"].sum() == 6 and r["unstable"] == [[]]
+    assert r["features"].shape == (30, OBS_DIM)  # one observed state per step
+
+
+def test_evaluation_shows_a_progress_bar_by_default(capsys):
+    evaluate([Method("still", OpenLoopSequence(torch.zeros(HORIZON, ACTION_DIM)))], _test_fleet(), repeats=1)
+    assert "evaluate" in capsys.readouterr().err

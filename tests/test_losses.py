@@ -253,3 +253,96 @@ def test_loss_parameters_are_the_modules_own_and_restore_from_a_state_dict():
     ReconstructionLoss(fresh, make_decoder("lstm", OBS, ACT, hidden=8, embed_dim=4)).load_state_dict(loss.state_dict())
     for a, b in zip(encoder.state_dict().values(), fresh.state_dict().values()):
         torch.testing.assert_close(a, b)
+
+
+# ---------------------------------------------------------------------- SEN and reconstruction: small exact cases
+def _identity_probe(dim):
+    """A policy a = s (identity weights) and an embedder u = a: SEN then measures the spread of the states."""
+    linear = torch.nn.Linear(dim, dim)
+    with torch.no_grad():
+        linear.weight.copy_(torch.eye(dim))
+        linear.bias.zero_()
+    policy = TensorDictModule(linear, in_keys=[keys.OBS], out_keys=[keys.ACTION])
+    embedder = TensorDictModule(torch.nn.Identity(), in_keys=[keys.ACTION], out_keys=[keys.EMBEDDING])
+    return policy, embedder
+
+
+def test_sen_forms_on_a_known_batch():
+    """u_0 = 0, u_1 = (3, 0, 0, 4) (two systems, T = 2, D = 4): centroid (1.5, 0, 0, 2), distances 2.5."""
+    obs = torch.tensor([[[0.0, 0.0], [0.0, 0.0]], [[3.0, 0.0], [0.0, 4.0]]])
+    td = TensorDict({keys.OBS: obs}, batch_size=[2, 2])
+    policy, embedder = _identity_probe(2)
+    norm, variance = (SENLoss(policy, embedder, form=form)(td) for form in ("norm", "variance"))
+    assert norm[keys.LOSS_SEN].item() == pytest.approx(2.5)  # mean_i ||u_i - u_c||
+    assert variance[keys.LOSS_SEN].item() == pytest.approx(6.25 / 4)  # mean_i ||u_i - u_c||^2 / D
+    for out in (norm, variance):
+        assert out["embedding_spread"].item() == pytest.approx(6.25)
+    same = TensorDict({keys.OBS: obs[[1, 1]]}, batch_size=[2, 2])  # identical systems: no spread, still >= 0
+    assert SENLoss(policy, embedder, form="norm")(same)["embedding_spread"].item() == 0.0
+
+
+def test_sen_needs_two_systems():
+    policy, encoder = small_policy(), make_encoder("gru", OBS, ACT, hidden=8, embed_dim=4)
+    loss = SENLoss(policy, encoder)
+    with pytest.raises(ValueError, match="at least 2 systems"):
+        loss(collected()[:1])
+    assert torch.isfinite(loss(collected()[:2])[keys.LOSS_SEN])
+
+
+def test_sen_default_relative_eps_is_one_hundredth():
+    policy, encoder = small_policy(), make_encoder("gru", OBS, ACT, hidden=8, embed_dim=4)
+    td = collected()
+    default = SENLoss(policy, encoder, form="relative")(td)[keys.LOSS_SEN]
+    torch.testing.assert_close(default, SENLoss(policy, encoder, form="relative", relative_eps=1e-2)(td)[keys.LOSS_SEN])
+
+
+def test_sen_inputs_are_the_policys_and_the_embedders_other_inputs():
+    """The collected action is recomputed, so SEN needs none; an embedder's other inputs are read from the data."""
+    policy = small_policy()
+    step_aware = TensorDictModule(lambda a, t: torch.cat([a, t.float()], -1), in_keys=[keys.ACTION, keys.STEP_COUNT],
+                                  out_keys=[keys.EMBEDDING])
+    loss = SENLoss(policy, step_aware)
+    assert set(loss.in_keys) == {keys.OBS, keys.STEP_COUNT}
+    td = collected()
+    torch.testing.assert_close(loss(td.exclude(keys.ACTION)), loss(td))
+
+
+def test_sen_graph_reaches_the_policys_parameters_only():
+    """Every leaf SEN's backward would accumulate a gradient into is a policy parameter."""
+    policy, encoder = small_policy(), make_encoder("lstm", OBS, ACT, hidden=8, embed_dim=4)
+    loss = SENLoss(policy, encoder)(collected())[keys.LOSS_SEN]
+    leaves, seen, stack = set(), set(), [loss.grad_fn]
+    while stack:
+        node = stack.pop()
+        if node is None or node in seen:
+            continue
+        seen.add(node)
+        if hasattr(node, "variable"):  # an AccumulateGrad node
+            leaves.add(id(node.variable))
+        stack.extend(next_fn for next_fn, _ in node.next_functions)
+    assert leaves == {id(p) for p in policy.parameters()}
+
+
+def test_losses_accept_nested_keys_outside_the_system_tree():
+    next_obs = TensorDictModule(lambda a, s: torch.cat([a, s], -1), in_keys=[keys.ACTION, (keys.NEXT, keys.OBS)],
+                                out_keys=[keys.EMBEDDING])
+    td = collected()
+    td[keys.NEXT, keys.OBS] = torch.randn(B, T, OBS)
+    assert torch.isfinite(SENLoss(small_policy(), next_obs)(td)[keys.LOSS_SEN])
+
+
+def test_normalized_reconstruction_is_the_mse_in_normalised_coordinates():
+    """The observation part of the error is divided by the normaliser's scale, the action part is not
+    (a batch whose B and T both differ from OBS + ACT)."""
+    encoder = make_encoder("gru", OBS, ACT, hidden=8, embed_dim=4)
+    decoder = make_decoder("gru", OBS, ACT, hidden=8, embed_dim=4)
+    td = collected()[:4, :3]
+    td[keys.OBS] = td[keys.OBS] * torch.tensor([1.0, 10.0, 100.0])
+    encoder.fit_normalizer(td)
+    scale = torch.cat([encoder.normalizer.scale, torch.ones(ACT)])
+    assert not torch.allclose(scale, torch.ones(OBS + ACT))
+    prediction = decoder(encoder(td.select(keys.OBS, keys.ACTION)))[keys.RECONSTRUCTION]
+    target = torch.cat([td[keys.OBS], td[keys.ACTION]], -1)
+    expected = ((prediction - target) / scale).pow(2).mean()
+    got = ReconstructionLoss(encoder, decoder, normalized=True)(td)[keys.LOSS_RECONSTRUCTION]
+    torch.testing.assert_close(got, expected)

@@ -1,5 +1,6 @@
 """The shared training loop: label-free policy selection, blind to labels, resumable bit for bit."""
 
+import pytest
 import torch
 
 from components.encoders import make_decoder, make_encoder
@@ -82,3 +83,134 @@ def test_interrupted_training_resumes_bit_for_bit(tmp_path):
     assert Checkpointer(tmp_path / "resumed" / "ckpt", body="cheetah").load()["iteration"] == 4
     for name, value in straight.items():
         assert torch.equal(value, resumed[name]), name
+
+
+class _Interrupt(Exception):
+    """Stands for Ctrl-C / a kill at one iteration: raised from ``select``, before that iteration's checkpoint."""
+
+
+class _Recorder:
+    """A logger and checkpointer spy: what was logged at which step, which iterations were saved."""
+
+    def __init__(self):
+        self.logged = []
+
+    def log_scalar(self, key, value, step):
+        self.logged.append((key, step))
+
+
+def _run(directory, *, iterations, checkpoint_every, capacity, stop_at=None, warmup=1, logger=None, **kw):
+    """Cheetah run of B=4; with ``stop_at`` it dies at that iteration (after its updates, before any save)."""
+    env, policy, model_loss, sen = _parts()
+    buffer = make_trajectory_buffer(capacity, scratch_dir=directory / "replay" / "storage", batch_size=4)
+
+    def select(p):
+        if select.calls == stop_at:
+            raise _Interrupt
+        select.calls += 1
+        return 0.0
+
+    select.calls = 1 + warmup  # select runs every iteration after the warm-up: counts the iteration
+    schedule = TrainSchedule(iterations=iterations, warmup=warmup, checkpoint_every=checkpoint_every, select_every=1,
+                             log_every=1)
+    try:
+        metrics = train(env=env, policy=policy, model_loss=model_loss, sen_loss=sen, buffer=buffer, schedule=schedule,
+                        checkpointer=Checkpointer(directory / "ckpt", body="cheetah"), progress=False, select=select,
+                        logger=logger, **kw)
+    except _Interrupt:
+        return None
+    return metrics, [p.detach().clone() for p in list(policy.parameters()) + list(model_loss.parameters())], buffer
+
+
+# (iterations, checkpoint_every, capacity, where the first process dies): after a checkpoint with a
+# buffer that has wrapped over slots the checkpoint holds; before the first checkpoint; one
+# iteration before the end.
+@pytest.mark.parametrize("iterations,every,capacity,stop_at", [(8, 4, 20, 7), (8, 4, 1000, 2), (5, 4, 1000, 5)])
+def test_a_run_interrupted_anywhere_resumes_to_the_uninterrupted_weights(tmp_path, iterations, every, capacity,
+                                                                          stop_at):
+    _, straight, _ = _run(tmp_path / "a", iterations=iterations, checkpoint_every=every, capacity=capacity)
+    assert _run(tmp_path / "b", iterations=iterations, checkpoint_every=every, capacity=capacity,
+                stop_at=stop_at) is None
+    _, resumed, buffer = _run(tmp_path / "b", iterations=iterations, checkpoint_every=every, capacity=capacity)
+    assert len(buffer) == min(capacity, iterations * 4)
+    for a, b in zip(straight, resumed):
+        assert torch.equal(a, b)
+
+
+def test_a_finished_run_trains_no_further_and_a_fresh_one_runs_every_iteration(tmp_path):
+    metrics, weights, buffer = _run(tmp_path, iterations=3, checkpoint_every=0, capacity=1000)
+    assert len(buffer) == 3 * 4 and Checkpointer(tmp_path / "ckpt", body="cheetah").load()["iteration"] == 3
+    assert {"InterSAD/loss_reconstruction", "InterSAD/loss_sen", "InterSAD/embedding_spread",
+            "InterSAD/task_reward"} <= set(metrics)
+    again, weights_again, _ = _run(tmp_path, iterations=3, checkpoint_every=0, capacity=1000)
+    assert again == {}
+    for a, b in zip(weights, weights_again):
+        assert torch.equal(a, b)
+
+
+def test_logs_every_log_every_and_checkpoints_every_checkpoint_every_and_at_the_end(tmp_path):
+    logger, saved = _Recorder(), []
+
+    class Spy(Checkpointer):
+        def save(self, **kw):
+            saved.append(kw["iteration"])
+            super().save(**kw)
+
+    env, policy, model_loss, sen = _parts()
+    schedule = TrainSchedule(iterations=7, warmup=1, checkpoint_every=3, log_every=2)
+    train(env=env, policy=policy, model_loss=model_loss, sen_loss=sen, schedule=schedule, logger=logger,
+          checkpointer=Spy(tmp_path, body="cheetah"), progress=False)
+    assert saved == [3, 6, 7]
+    assert sorted({step for _, step in logger.logged}) == [2, 4, 6]
+    assert ("InterSAD/loss_reconstruction", 2) in logger.logged and ("InterSAD/task_reward", 6) in logger.logged
+    saved.clear()
+    train(env=env, policy=policy, model_loss=model_loss, sen_loss=sen, progress=False,
+          schedule=TrainSchedule(iterations=9, warmup=1, checkpoint_every=0),
+          checkpointer=Spy(tmp_path / "b", body="cheetah"))
+    assert saved == [9]  # checkpoint_every=0: only the end
+
+
+def test_sen_moves_the_policy_only_after_the_warmup_and_never_without_sen():
+    def policy_after(iterations, warmup, sen_on=True):
+        env, policy, model_loss, sen = _parts()
+        before = [p.detach().clone() for p in policy.parameters()]
+        untrained = [p.detach().clone() for p in model_loss.parameters()]
+        calls = []
+
+        def first_batch(batch):
+            calls.append(batch)
+            assert all(torch.equal(a, b) for a, b in zip(untrained, model_loss.parameters()))  # before any update
+
+        train(env=env, policy=policy, model_loss=model_loss, sen_loss=sen if sen_on else None, progress=False,
+              schedule=TrainSchedule(iterations=iterations, warmup=warmup, checkpoint_every=0),
+              on_first_batch=first_batch)
+        assert len(calls) == 1 and keys.SYSTEM not in calls[0].keys()  # once, the first batch, labels excluded
+        return all(torch.equal(a, b) for a, b in zip(before, policy.parameters()))
+
+    assert policy_after(3, warmup=3)  # still warming up
+    assert not policy_after(4, warmup=3)  # one SEN step
+    assert policy_after(4, warmup=1, sen_on=False)  # the w/o SEN ablation
+
+
+def test_selection_ties_keep_the_earliest_policy(tmp_path):
+    env, policy, model_loss, sen = _parts()
+    metrics = train(env=env, policy=policy, model_loss=model_loss, sen_loss=sen, select=lambda p: 1.0,
+                    schedule=TrainSchedule(iterations=5, warmup=1, select_every=2, checkpoint_every=0), progress=False)
+    assert metrics["InterSAD/selected_iteration"] == 2
+
+
+def test_the_schedule_defaults_are_the_papers_and_bad_values_are_refused():
+    assert TrainSchedule() == TrainSchedule(iterations=4500, warmup=1000, lr_model=1e-3, lr_policy=1e-3,
+                                            grad_clip=0.1, checkpoint_every=500, log_every=10, select_every=0)
+    TrainSchedule(iterations=0, warmup=0, checkpoint_every=0, select_every=0, lr_model=1e-9)  # the extremes
+    for bad in ({"iterations": -1}, {"warmup": 1.5}, {"log_every": "10"}, {"lr_model": 0}, {"lr_policy": -1e-3},
+                {"grad_clip": float("inf")}, {"lr_model": float("nan")}, {"lr_policy": "1e-3"}):
+        with pytest.raises(ValueError, match=f"TrainSchedule.{next(iter(bad))}"):
+            TrainSchedule(**bad)
+
+
+def test_training_shows_a_progress_bar_by_default(capsys):
+    env, policy, model_loss, sen = _parts()
+    train(env=env, policy=policy, model_loss=model_loss, sen_loss=sen, name="probe-training",
+          schedule=TrainSchedule(iterations=2, warmup=1, checkpoint_every=0))
+    assert "probe-training" in capsys.readouterr().err
