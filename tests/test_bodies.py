@@ -206,3 +206,61 @@ def test_user_body_in_a_fleet():
     assert fleet.models[2].geom_size[2, 1] == pytest.approx(0.45)
     with pytest.raises(ValueError, match="dm_task"):
         FleetEnv(CARTPOLE, [None], backend="reference")
+
+
+def test_a_body_the_fleet_cannot_run_is_refused_when_built():
+    """Each mismatch between a Body's declaration and its model is a ValueError at construction."""
+    import dataclasses
+
+    # reset="dm_control" and the reference backend need both the task and the physics class
+    for body in (CARTPOLE, dataclasses.replace(CARTPOLE, dm_task=CHEETAH.dm_task),
+                 dataclasses.replace(CARTPOLE, dm_physics=CHEETAH.dm_physics)):
+        for kwargs in (dict(reset="dm_control"), dict(backend="reference")):
+            with pytest.raises(ValueError, match="dm_task/dm_physics"):
+                FleetEnv(body, [None], **kwargs)
+    with pytest.raises(ValueError, match="action_dim"):
+        FleetEnv(dataclasses.replace(CARTPOLE, action_dim=2), [None])
+    unlimited = _CARTPOLE.replace('ctrllimited="true" ctrlrange="-1 1"', 'ctrllimited="false"')
+    with pytest.raises(ValueError, match="ctrlrange"):
+        FleetEnv(dataclasses.replace(CARTPOLE, spec=lambda: load_spec(unlimited)), [None])
+    with pytest.raises(ValueError, match="observation has shape"):
+        FleetEnv(dataclasses.replace(CARTPOLE, obs_dim=5), [None])
+    with pytest.raises(ValueError, match="observation has shape"):
+        FleetEnv(dataclasses.replace(CARTPOLE, reward=lambda r: r.qpos), [None])
+
+
+# A ball on a slide joint above the floor. Its arena is too small for the contact solver: MuJoCo raises
+# ("mj_stackAlloc: out of memory") when the ball touches the floor, which the thick one does on step 3.
+_BALL = """
+<mujoco model="ball">
+  <size memory="3K"/>
+  <option timestep="0.01"/>
+  <worldbody>
+    <geom name="floor" type="plane" size="3 3 .1"/>
+    <body name="ball" pos="0 0 1">
+      <joint name="lift" type="slide" axis="0 0 1"/>
+      <geom name="ball" type="sphere" size=".1" mass="1" condim="6"/>
+    </body>
+  </worldbody>
+  <actuator><motor name="push" joint="lift" ctrllimited="true" ctrlrange="-1 1"/></actuator>
+</mujoco>
+"""
+BALL = Body(name="ball", spec=lambda: load_spec(_BALL), observation=lambda r: np.concatenate([r.qpos, r.qvel], axis=1),
+            reward=lambda r: r.qpos[:, 0], obs_dim=2, action_dim=1, frame_skip=2)
+
+
+def test_a_system_mujoco_raises_on_is_frozen_and_flagged_while_the_rest_goes_on():
+    from intersad.defects import geom_radius
+
+    fleet = FleetEnv(BALL, [None, geom_radius("ball", value=0.99), None], horizon=5, seed=0)
+    td = fleet.reset()
+    unstable, obs, states = [], [], []
+    for _ in range(5):
+        td = fleet.step(td.set("action", torch.zeros(3, 1)))["next"]
+        unstable.append(td["system", "unstable"].tolist())
+        obs.append(td["observation"])
+        states.append(fleet.physics_state())
+    assert unstable[1] == [False, False, False] and all(u == [False, True, False] for u in unstable[2:])
+    assert all(torch.equal(o[1], obs[1][1]) for o in obs[2:])  # frozen at its last state
+    assert all((s[1] == states[1][1]).all() for s in states[2:])
+    assert (torch.diff(torch.stack(obs)[:, [0, 2], 0], dim=0) < 0).all()  # the others keep falling

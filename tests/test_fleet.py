@@ -2,6 +2,7 @@
 
 import pickle
 
+import mujoco
 import numpy as np
 import pytest
 import torch
@@ -9,12 +10,16 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 from scipy import stats
 from torchrl.collectors import Collector, MultiSyncCollector
+from torchrl.data import Categorical
 from torchrl.envs.utils import check_env_specs
 
 from components.bodies import BODIES
+from components.defects import THICK_CHEETAH
 from intersad import keys
-from intersad.defects import Defect, actuator_gear
+from intersad.anomalies import RewardBias, choose_anomalous
+from intersad.defects import Defect, DefectError, actuator_gear, geom_radius
 from intersad.fleet import FleetEnv, make_fleet
+from intersad.systems import SystemsEnv
 
 
 def _random_actions(fleet, steps, seed=0):
@@ -266,3 +271,287 @@ def test_fast_backend_does_not_depend_on_thread_count():
         _probe(fleet, _random_actions(fleet, 7))
         states.append(fleet.physics_state())
     np.testing.assert_array_equal(states[0], states[1])
+
+
+# ---------------------------------------------------------------------------- SystemsEnv contract
+class _Toy(SystemsEnv):
+    """A SystemsEnv of the base class's defaults: system i's clean state is [i, steps since its reset]."""
+
+    def __init__(self, labels=(False, True, False, True, False), **kwargs):
+        self.seeds = []  # what _seed_systems received
+        super().__init__(labels=torch.as_tensor(labels), obs_dim=2, action_dim=1, **kwargs)
+        self.state = torch.zeros(self.num_probe, 2)
+
+    def _seed_systems(self, seed):
+        self.seeds.append(seed)
+
+    def _reset_systems(self, system_index, slots):
+        self.state[slots] = torch.stack([system_index.float(), torch.zeros(len(slots))], 1)
+        return self.state[slots]
+
+    def _step_systems(self, action):
+        self.state[:, 1] += 1
+        return self.state.clone(), self.state[:, 0].clone(), torch.zeros(self.num_probe, dtype=torch.bool)
+
+
+def _draws(env, resets=4):
+    """The systems each of a few successive resets puts in the slots."""
+    return [env.reset()[keys.SYSTEM_INDEX].tolist() for _ in range(resets)]
+
+
+def test_systems_env_defaults_are_the_documented_ones():
+    """Actions in [-1, 1], T = 10, no noise, seed 0 (the subclass's randomness seeded too)."""
+    env, explicit = _Toy(num_probe=2), _Toy(num_probe=2, action_low=-1.0, action_high=1.0, horizon=10,
+                                             obs_noise=0.0, seed=0)
+    for e in (env, explicit):
+        assert torch.equal(e.action_spec.space.low, torch.full((2, 1), -1.0))
+        assert torch.equal(e.action_spec.space.high, torch.full((2, 1), 1.0))
+    assert env.horizon == 10 and env.obs_noise == 0.0 and env.seeds == [0]
+    assert _draws(env) == _draws(explicit)
+    td = env.reset()
+    assert torch.equal(td[keys.OBS], env.state)  # noise-free: the clean state itself
+    for t in range(1, 11):
+        td = env.step(td.set(keys.ACTION, torch.zeros(2, 1)))["next"]
+        assert td[keys.TRUNCATED].all() == (t == 10) and td[keys.DONE].all() == (t == 10)
+        assert torch.equal(td[keys.OBS], env.state)
+
+
+def test_systems_env_seed_seeds_the_slots_and_the_subclass():
+    seeded, unseeded = _Toy(num_probe=2, seed=7), _Toy(num_probe=2, seed=None)
+    assert seeded.seeds == [7]
+    unseeded.set_seed(7)
+    assert unseeded.seeds == [7] and _draws(seeded) == _draws(unseeded)
+    # None seeds deterministically, as 0: in the constructor and in set_seed
+    assert _draws(_Toy(num_probe=2, seed=None)) == _draws(_Toy(num_probe=2, seed=0))
+    env = _Toy(num_probe=2, seed=3)
+    env.set_seed(None)
+    assert env.seeds == [3, 0] and _draws(env) == _draws(_Toy(num_probe=2, seed=0))
+
+
+def test_systems_env_validation_boundaries():
+    """The extreme valid values are accepted; the first invalid ones are refused, naming the field."""
+    assert _Toy(labels=[True]).num_systems == 1  # one system is a fleet
+    for n in (1, 5):
+        assert _Toy(num_probe=n).batch_size == (n,)
+    for n in (0, 6):
+        with pytest.raises(ValueError, match="num_probe"):
+            _Toy(num_probe=n)
+    env = _Toy(horizon=1)
+    td = env.step(env.reset().set(keys.ACTION, torch.zeros(5, 1)))["next"]
+    assert td[keys.TRUNCATED].all()
+    with pytest.raises(ValueError, match="horizon"):
+        _Toy(horizon=0)
+    for noise in (-1e-9, float("nan")):
+        with pytest.raises(ValueError, match="obs_noise"):
+            _Toy(obs_noise=noise)
+    for labels in ([], [[False, True]]):
+        with pytest.raises(ValueError, match="labels"):
+            _Toy(labels=labels)
+
+
+def test_reward_anomaly_must_flag_each_system_and_joins_the_labels():
+    labels = [False, True, False, False, False]
+    env = _Toy(labels=labels, reward_anomaly=RewardBias([False, False, True, False, False], bias=1.0))
+    assert env.labels.tolist() == [False, True, True, False, False]
+    with pytest.raises(ValueError, match="reward_anomaly"):
+        _Toy(labels=labels, reward_anomaly=RewardBias([False, True, True, False], bias=1.0))
+
+
+def test_done_specs_are_binary_flags_and_the_env_is_batch_locked():
+    fleet = make_fleet("cheetah", num_systems=3, num_probe=2, seed=0)
+    for key in (keys.DONE, keys.TERMINATED, keys.TRUNCATED):
+        assert fleet.full_done_spec[key] == Categorical(2, shape=(2, 1), dtype=torch.bool)
+    assert fleet.batch_locked
+    td = fleet.reset()
+    td[keys.ACTION] = torch.zeros(2, 6)
+    with pytest.raises(RuntimeError, match="shape"):
+        fleet.step(td[:1])
+
+
+def _partial_reset(fleet, td, mask):
+    """Reset the masked slots, as a collector does: the current data plus a ``_reset`` mask."""
+    return fleet.reset(td.set("_reset", torch.tensor(mask).unsqueeze(-1)))
+
+
+def test_partial_reset_restarts_only_the_masked_slots():
+    # every system probed: a masked slot restarts its own system in place, the others go on untouched
+    fleet = make_fleet("cheetah", num_systems=4, seed=0)
+    td = fleet.reset()
+    for _ in range(2):
+        td = fleet.step(td.set(keys.ACTION, torch.full((4, 6), 0.3)))["next"]
+    before = fleet.physics_state()
+    td = _partial_reset(fleet, td, [True, False, False, True])
+    assert fleet.system_index.tolist() == [0, 1, 2, 3]
+    after = fleet.physics_state()
+    np.testing.assert_array_equal(after[[1, 2]], before[[1, 2]])
+    assert (after[[0, 3]][:, fleet.layout.qvel] == 0).all() and (before[[0, 3]][:, fleet.layout.qvel] != 0).any()
+    td = fleet.step(td.set(keys.ACTION, torch.full((4, 6), 0.3)))["next"]
+    assert td[keys.STEP_COUNT].squeeze(-1).tolist() == [1, 3, 3, 1]
+    # B < N: masked slots draw systems no other slot holds; the unmasked ones keep theirs
+    fleet = make_fleet("cheetah", num_systems=5, num_probe=4, seed=1)
+    td = fleet.reset()
+    index = fleet.system_index
+    g = torch.Generator().manual_seed(0)
+    for _ in range(15):
+        mask = torch.rand(4, generator=g) < 0.5
+        td = _partial_reset(fleet, td, mask.tolist())
+        new = fleet.system_index
+        assert torch.equal(new[~mask], index[~mask]) and torch.equal(td[keys.SYSTEM_INDEX], new)
+        assert new.unique().numel() == 4, new  # a system sits in one slot at a time
+        index = new
+
+
+def test_noise_free_fleet_observes_the_clean_state_and_its_steps_draw_nothing():
+    """obs_noise=0: the observation is the state itself, and which systems a reset draws depends on the
+    seed and the resets before it, not on how many steps ran in between."""
+    kwargs = dict(num_systems=6, num_probe=2, horizon=3, seed=2)
+    a, b = make_fleet("cheetah", **kwargs), make_fleet("cheetah", **kwargs)
+    drawn_a, drawn_b = [], []
+    for steps in (0, 2, 3, 1):
+        drawn_a.append(a.reset()[keys.SYSTEM_INDEX].tolist())
+        td = b.reset()
+        drawn_b.append(td[keys.SYSTEM_INDEX].tolist())
+        for _ in range(steps):
+            td = b.step(td.set(keys.ACTION, torch.full((2, 6), 0.5)))["next"]
+            state = torch.from_numpy(b.physics_state())
+            clean = torch.cat([state[:, b.layout.qpos][:, 1:], state[:, b.layout.qvel]], 1).float()
+            assert torch.equal(td[keys.OBS], clean)
+    assert drawn_a == drawn_b
+
+
+# ---------------------------------------------------------------------------- FleetEnv construction
+def test_fleet_defaults_are_the_documented_ones():
+    fleet = FleetEnv("cheetah", [None, None, None])
+    explicit = FleetEnv("cheetah", [None, None, None], horizon=10, obs_noise=0.0, seed=0, num_probe=3)
+    assert fleet.horizon == 10 and fleet.obs_noise == 0.0 and fleet.num_probe == 3
+    fleet.reset(), explicit.reset()
+    np.testing.assert_array_equal(fleet.physics_state(), explicit.physics_state())
+    # seed=None seeds deterministically, as 0
+    none = FleetEnv("cheetah", [None, None, None], seed=None)
+    none.reset()
+    np.testing.assert_array_equal(none.physics_state(), explicit.physics_state())
+    # the action spec's bounds are the actuators' ctrlrange
+    ctrlrange = torch.as_tensor(fleet.models[0].actuator_ctrlrange, dtype=torch.float32)
+    assert torch.equal(fleet.action_spec.space.low, ctrlrange[:, 0].expand(3, 6))
+    assert torch.equal(fleet.action_spec.space.high, ctrlrange[:, 1].expand(3, 6))
+
+
+def test_make_fleet_defaults_are_the_documented_ones():
+    fleet = make_fleet("cheetah", nthread=1)
+    assert fleet.num_systems == 1000 and fleet.num_probe == 1000 and fleet.horizon == 10
+    assert fleet.obs_noise == 0.0 and fleet.backend == "fast" and fleet.reset_mode == "paper"
+    assert torch.equal(fleet.labels, choose_anomalous(1000, 0.1, 0))  # seed 0
+
+
+def test_seed_none_fleet_with_probing_and_tolerance_replays_seed_zero():
+    kwargs = dict(num_probe=2, obs_noise=0.1, tolerance=0.05, horizon=2)
+    systems = [None, THICK_CHEETAH, None, None]
+    none, zero = FleetEnv("cheetah", systems, seed=None, **kwargs), FleetEnv("cheetah", systems, seed=0, **kwargs)
+    for a, b in zip(none.models, zero.models):
+        np.testing.assert_array_equal(a.geom_size, b.geom_size)
+    for _ in range(3):
+        x, y = none.reset(), zero.reset()
+        assert torch.equal(x[keys.SYSTEM_INDEX], y[keys.SYSTEM_INDEX]) and torch.equal(x[keys.OBS], y[keys.OBS])
+        np.testing.assert_array_equal(none.physics_state(), zero.physics_state())
+
+
+@pytest.mark.parametrize("backend", ["fast", "reference"])
+def test_single_system_fleet(backend):
+    fleet = FleetEnv("cheetah", [THICK_CHEETAH], backend=backend, horizon=3, seed=0)
+    rollout = fleet.rollout(3)
+    assert rollout.shape == (1, 3) and rollout["next", keys.TRUNCATED][:, -1].all()
+    assert fleet.labels.tolist() == [True] and torch.isfinite(rollout["next", keys.OBS]).all()
+
+
+def test_tolerance_spreads_the_fleets_defect_parameters_per_system():
+    radius = 0.05  # thick_cheetah's capsules
+    geoms = ["torso", "head", "bthigh", "bshin", "bfoot", "fthigh", "fshin", "ffoot"]
+    systems = [None, THICK_CHEETAH, None, THICK_CHEETAH]
+    fleet = FleetEnv("cheetah", systems, tolerance=0.05, seed=3)  # tolerance_of: the fleet's defect
+    ids = [mujoco.mj_name2id(fleet.models[0], mujoco.mjtObj.mjOBJ_GEOM, g) for g in geoms]
+    nominal = FleetEnv("cheetah", [None]).models[0]
+    radii = np.stack([m.geom_size[ids, 0] for m in fleet.models])  # [system, geom]
+    assert np.unique(radii).size == radii.size  # each system and part its own draw
+    for row, d in zip(radii, systems):
+        base = nominal.geom_size[ids, 0] if d is None else radius
+        assert (np.abs(row / base - 1) <= 0.05).all()
+    others = np.setdiff1d(np.arange(nominal.ngeom), ids)
+    for m in fleet.models:
+        np.testing.assert_array_equal(m.geom_size[others], nominal.geom_size[others])
+        np.testing.assert_array_equal(m.geom_friction, nominal.geom_friction)
+    # the spread is seeded by tolerance_seed, which defaults to seed
+    again = FleetEnv("cheetah", systems, tolerance=0.05, seed=8, tolerance_seed=3)
+    for a, b in zip(fleet.models, again.models):
+        np.testing.assert_array_equal(a.geom_size, b.geom_size)
+    # the extremes of [0, 1)
+    assert FleetEnv("cheetah", systems[:2], tolerance=0.99, seed=0).num_systems == 2
+    with pytest.raises(ValueError, match="tolerance"):
+        FleetEnv("cheetah", systems[:2], tolerance=1.0)
+    with pytest.raises(ValueError, match="tolerance_of"):
+        FleetEnv("cheetah", [None, None], tolerance=0.05)
+
+
+def test_identical_systems_share_one_compiled_model_across_fleets():
+    a, b = FleetEnv("cheetah", [None, THICK_CHEETAH]), FleetEnv("cheetah", [THICK_CHEETAH, None, THICK_CHEETAH])
+    assert a.models[0] is b.models[1] and a.models[1] is b.models[0] is b.models[2]
+
+
+def test_a_bad_defect_is_refused_when_the_fleet_is_built():
+    bad = Defect(geom_radius(["wing"], value=0.1), name="winged")
+    # by make_fleet even when no system carries it
+    with pytest.raises(DefectError, match="winged.*cheetah"):
+        make_fleet("cheetah", num_systems=4, anomaly_ratio=0.0, defect=bad)
+    # the systems that carry it are named, at most ten of them
+    with pytest.raises(DefectError, match=r"winged' on cheetah systems \[0, 1, 2, 3, 4, 5, 6, 7, 8, 9\]:"):
+        FleetEnv("cheetah", [bad] * 12)
+    # a bad setting is the setting's fault, not the (good) defect's
+    with pytest.raises(ValueError, match="^mass='heavy'") as raised:
+        make_fleet("cheetah", num_systems=2, mass="heavy")
+    assert not isinstance(raised.value, DefectError)
+
+
+def test_dm_control_resets_draw_a_fresh_start_every_time():
+    fleet = FleetEnv("cheetah", [None], reset="dm_control", seed=0)
+    starts = []
+    for _ in range(30):
+        fleet.reset()
+        starts.append(fleet.physics_state()[0, fleet.layout.qpos])
+    assert np.unique(np.stack(starts), axis=0).shape[0] == 30
+
+
+# ---------------------------------------------------------------------------- sharding
+def _shard(factory):
+    return pickle.loads(pickle.dumps(factory))()
+
+
+def test_shard_factories_split_the_fleet_as_documented():
+    fleet = make_fleet("cheetah", num_systems=5, anomaly_ratio=0.4, seed=3, nthread=1)
+    # k in [1, N]: one shard is the whole fleet, N shards one system each
+    (whole,) = [_shard(f) for f in fleet.shard_factories(1)]
+    assert whole.system_ids.tolist() == [0, 1, 2, 3, 4] and torch.equal(whole.labels, fleet.labels)
+    singles = [_shard(f) for f in fleet.shard_factories(5)]
+    assert [s.system_ids.tolist() for s in singles] == [[0], [1], [2], [3], [4]]
+    for k in (0, 6):
+        with pytest.raises(ValueError, match=f"k={k}"):
+            fleet.shard_factories(k)
+    # a fleet that probes all: each shard probes all its systems (contiguous, sizes 3 and 2)
+    shards = [_shard(f) for f in fleet.shard_factories(2)]
+    assert [s.system_ids.tolist() for s in shards] == [[0, 1, 2], [3, 4]]
+    assert [s.num_probe for s in shards] == [3, 2]
+    assert [_shard(f).num_probe for f in fleet.shard_factories(2, num_probe=1)] == [1, 1]
+    # shard i is seeded with seed + 1 + i
+    for i, shard in enumerate(shards):
+        alone = FleetEnv("cheetah", shard.systems, system_ids=shard.system_ids.tolist(), seed=3 + 1 + i)
+        shard.reset(), alone.reset()
+        np.testing.assert_array_equal(shard.physics_state(), alone.physics_state())
+    unseeded = FleetEnv("cheetah", [None, None], seed=None)
+    assert [_shard(f).system_ids.tolist() for f in unseeded.shard_factories(2)] == [[0], [1]]
+
+
+def test_shard_factories_split_the_probing_slots():
+    fleet = make_fleet("cheetah", num_systems=8, num_probe=4, seed=0, nthread=1)
+    assert [_shard(f).num_probe for f in fleet.shard_factories(2)] == [2, 2]  # B // k
+    assert [_shard(f).num_probe for f in fleet.shard_factories(2, num_probe=1)] == [1, 1]
+    assert [_shard(f).num_probe for f in fleet.shard_factories(4)] == [1, 1, 1, 1]
+    with pytest.raises(ValueError, match="smaller than k"):
+        make_fleet("cheetah", num_systems=6, num_probe=1, seed=0).shard_factories(2)
