@@ -161,6 +161,8 @@ def train_ddpg(
     )
     if start == 0:  # a resumed env continues from the checkpoint's random state instead
         collector.set_seed(seed)
+    else:  # building the collector ran the noisy policy once: back to the checkpoint's RNG
+        torch.set_rng_state(state["torch_rng"])
 
     def update(batch):
         loss_value, _ = loss.loss_value(batch)

@@ -129,6 +129,8 @@ def train(
     # The collector steps the very policy object SEN updates (same process, same device), so no
     # weight synchronisation is needed between iterations.
     collector = Collector(env, policy, frames_per_batch=frames, total_frames=frames * remaining, trust_policy=True)
+    if start:  # building the collector ran the policy once (exploration noise and all): back to the checkpoint's RNG
+        torch.set_rng_state(state["torch_rng"])
 
     def update(loss_module, optimizer, params, data):
         optimizer.zero_grad(set_to_none=True)

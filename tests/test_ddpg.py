@@ -145,3 +145,25 @@ def test_trains_the_project_policy_on_the_cheetah_fleet():
     train_ddpg(env, actor, iterations=3, updates_per_iteration=5, progress=lambda i, m: logged.append(m), **FAST)
     assert not torch.allclose(params(actor), before)
     assert all(torch.isfinite(torch.tensor(m["return"])) for m in logged) and logged[-1]["updates"] == 15
+
+
+@pytest.mark.parametrize("exploration", ["gaussian", "ou"])
+def test_an_interrupted_ddpg_resumes_to_the_uninterrupted_actor(tmp_path, exploration):
+    """Stopped after iteration 7 of 8 (past the warm-up: the networks, targets and optimisers have
+    state) and resumed from its checkpoint, DDPG ends on the same actor, bit for bit."""
+    from components.policies import make_policy
+    from intersad.checkpoint import Checkpointer
+    from intersad.fleet import make_fleet
+
+    def run(directory, iterations):
+        torch.manual_seed(0)
+        env = make_fleet("cheetah", num_systems=40, anomaly_ratio=0.0, num_probe=16, obs_noise=0.02, seed=0)
+        actor = make_policy(17, 6, hidden=(32, 32))
+        train_ddpg(env, actor, iterations=iterations, updates_per_iteration=5, seed=0, exploration=exploration,
+                   checkpointer=Checkpointer(directory, body="cheetah"), checkpoint_every=1)
+        return [p.detach().clone() for p in actor.parameters()]
+
+    straight = run(tmp_path / "a", 8)
+    run(tmp_path / "b", 7)
+    for a, b in zip(straight, run(tmp_path / "b", 8)):
+        assert torch.equal(a, b)

@@ -22,12 +22,16 @@ ENV = {**os.environ, "PYTHONWARNINGS": "ignore"}
 # Small InterSAD-T runs with every kind of state: a search, the paper loop with a replay buffer,
 # its w/o ERM ablation, DDPG, CSV logs. The buffer is read in place on a resume, or (capacity 200 <
 # 20 iterations x 16 trajectories) it wraps around and is restored from the checkpoint's copy.
-SMALL_RUN = ["preset=smoke", "baselines.random=false", "baselines.ablations=[erm]", "test.repeats=2"]
+# DDPG runs 8 iterations, so that it updates (from iteration 7, past its 1000 warm-up frames).
+SMALL_RUN = ["preset=smoke", "baselines.random=false", "baselines.ablations=[erm]", "test.repeats=2",
+             "baselines.ddpg_iterations=8"]
 CRASH_RUNS = {"in-place replay": SMALL_RUN, "wrapping replay": [*SMALL_RUN, "replay.capacity=200"]}
 # (point, n): where each successive process of the interrupted run dies (tests/faults.py)
 KILLS = {
+    # the paper loop and its ablation take 35 optimiser steps each (5 warm-up iterations of 1, then
+    # 2 per iteration), DDPG 10 per updating iteration: step#40 and step#15 die inside DDPG's updates
     "in-place replay": [("objective", 3), ("replace", 3), ("save", 2), ("step", 3), ("step", 24), ("dump", 1),
-                        ("step", 30), ("probe", 2)],
+                        ("step", 30), ("step", 40), ("step", 15), ("probe", 2)],
     # step#27 and step#12: the paper loop killed at iteration ~16, after the buffer wrapped over slots
     # its checkpoint at 10 still holds (from scratch: 5 warm-up iterations of 1 step, then 2 per iteration)
     "wrapping replay": [("objective", 5), ("save", 1), ("step", 27), ("step", 12), ("replace", 2), ("step", 40),

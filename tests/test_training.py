@@ -2,6 +2,8 @@
 
 import pytest
 import torch
+from tensordict.nn import TensorDictSequential
+from torchrl.modules import AdditiveGaussianModule
 
 from components.encoders import make_decoder, make_encoder
 from components.policies import make_policy
@@ -99,9 +101,14 @@ class _Recorder:
         self.logged.append((key, step))
 
 
-def _run(directory, *, iterations, checkpoint_every, capacity, stop_at=None, warmup=1, logger=None, **kw):
-    """Cheetah run of B=4; with ``stop_at`` it dies at that iteration (after its updates, before any save)."""
+def _run(directory, *, iterations, checkpoint_every, capacity, stop_at=None, warmup=1, logger=None, noise=False,
+         **kw):
+    """Cheetah run of B=4; with ``stop_at`` it dies at that iteration (after its updates, before any save);
+    with ``noise`` the fleet is probed with Gaussian exploration on the actions (as InterSAD-R trains)."""
     env, policy, model_loss, sen = _parts()
+    if noise:
+        kw["policy"] = TensorDictSequential(policy, AdditiveGaussianModule(env.action_spec[0], sigma_init=1.0,
+                                                                           sigma_end=1.0, std=0.1, safe=True))
     buffer = make_trajectory_buffer(capacity, scratch_dir=directory / "replay" / "storage", batch_size=4)
 
     def select(p):
@@ -113,8 +120,9 @@ def _run(directory, *, iterations, checkpoint_every, capacity, stop_at=None, war
     select.calls = 1 + warmup  # select runs every iteration after the warm-up: counts the iteration
     schedule = TrainSchedule(iterations=iterations, warmup=warmup, checkpoint_every=checkpoint_every, select_every=1,
                              log_every=1)
+    kw.setdefault("policy", policy)
     try:
-        metrics = train(env=env, policy=policy, model_loss=model_loss, sen_loss=sen, buffer=buffer, schedule=schedule,
+        metrics = train(env=env, model_loss=model_loss, sen_loss=sen, buffer=buffer, schedule=schedule,
                         checkpointer=Checkpointer(directory / "ckpt", body="cheetah"), progress=False, select=select,
                         logger=logger, **kw)
     except _Interrupt:
@@ -125,13 +133,15 @@ def _run(directory, *, iterations, checkpoint_every, capacity, stop_at=None, war
 # (iterations, checkpoint_every, capacity, where the first process dies): after a checkpoint with a
 # buffer that has wrapped over slots the checkpoint holds; before the first checkpoint; one
 # iteration before the end.
-@pytest.mark.parametrize("iterations,every,capacity,stop_at", [(8, 4, 20, 7), (8, 4, 1000, 2), (5, 4, 1000, 5)])
+# An exploring probe (noise on the actions) resumes exactly too.
+@pytest.mark.parametrize("iterations,every,capacity,stop_at,noise",
+                         [(8, 4, 20, 7, False), (8, 4, 1000, 2, False), (5, 4, 1000, 5, False), (8, 4, 1000, 7, True)])
 def test_a_run_interrupted_anywhere_resumes_to_the_uninterrupted_weights(tmp_path, iterations, every, capacity,
-                                                                          stop_at):
-    _, straight, _ = _run(tmp_path / "a", iterations=iterations, checkpoint_every=every, capacity=capacity)
-    assert _run(tmp_path / "b", iterations=iterations, checkpoint_every=every, capacity=capacity,
-                stop_at=stop_at) is None
-    _, resumed, buffer = _run(tmp_path / "b", iterations=iterations, checkpoint_every=every, capacity=capacity)
+                                                                          stop_at, noise):
+    run = dict(iterations=iterations, checkpoint_every=every, capacity=capacity, noise=noise)
+    _, straight, _ = _run(tmp_path / "a", **run)
+    assert _run(tmp_path / "b", stop_at=stop_at, **run) is None
+    _, resumed, buffer = _run(tmp_path / "b", **run)
     assert len(buffer) == min(capacity, iterations * 4)
     for a, b in zip(straight, resumed):
         assert torch.equal(a, b)
