@@ -85,7 +85,7 @@ def _main(argv=None) -> dict:
     try:
         config = OmegaConf.to_container(OmegaConf.merge(config, OmegaConf.from_dotlist(args.set)))
     except Exception as e:  # a malformed KEY=VALUE
-        raise ConfigError(f"--set {args.set}: {e}") from e
+        raise ConfigError(f"--set {args.set}: {' '.join(str(e).split())}") from e
     modules, test = state["modules"], config["test"]
     ratio = test["anomaly_ratio"] if args.anomaly_ratio is None else args.anomaly_ratio
     fleet = make_systems(config, args.systems, ratio, args.seed)
