@@ -364,13 +364,25 @@ class _FastBackend:
         states = states.copy()
         states[:, self.layout.time] += _CLOCK_OFFSET
         b.state[np.ix_(ids, self.full)] = states
-        b.forward(ids)  # dm_control's after-reset mj_forward: the readings at reset
+        failed = self._forward(ids)  # dm_control's after-reset mj_forward: the readings at reset
         sensordata = self.sensordata[ids]
         b.set_models(self.slot_models)
-        b.forward(ids, stage=mujoco.mjtStage.mjSTAGE_VEL)  # where the next step starts from
-        self.last[slots], self.last_sensordata[slots], self.frozen[slots] = states, sensordata, False
+        failed |= self._forward(ids, stage=mujoco.mjtStage.mjSTAGE_VEL)  # where the next step starts from
+        # a system MuJoCo cannot even start (its first forward raises) is frozen at its initial state,
+        # with no readings, and goes unstable at its first step
+        bad = np.isin(ids, sorted(failed))
+        sensordata[bad] = 0.0
+        self.last[slots], self.last_sensordata[slots], self.frozen[slots] = states, sensordata, bad
         obs, _ = self._readout(states, sensordata)
         return obs
+
+    def _forward(self, ids: np.ndarray, **kw) -> set:
+        """``Batch.forward`` on the slots ``ids``; returns the slots MuJoCo raised on (the others are done)."""
+        try:
+            self.batch.forward(ids, **kw)
+        except SimulationError as e:
+            return set(np.asarray(e.ids).tolist())
+        return set()
 
     def step(self, action: np.ndarray):
         b = self.batch

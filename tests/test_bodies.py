@@ -264,3 +264,16 @@ def test_a_system_mujoco_raises_on_is_frozen_and_flagged_while_the_rest_goes_on(
     assert all(torch.equal(o[1], obs[1][1]) for o in obs[2:])  # frozen at its last state
     assert all((s[1] == states[1][1]).all() for s in states[2:])
     assert (torch.diff(torch.stack(obs)[:, [0, 2], 0], dim=0) < 0).all()  # the others keep falling
+
+
+def test_a_system_mujoco_cannot_start_is_flagged_at_its_first_step_while_the_rest_goes_on():
+    """A ball that starts in contact (radius past its height) makes MuJoCo raise at reset itself."""
+    from intersad.defects import geom_radius
+
+    fleet = FleetEnv(BALL, [None, geom_radius("ball", value=1.02), None], horizon=3, seed=0)
+    td = fleet.reset()
+    assert torch.isfinite(td["observation"]).all()
+    for _ in range(3):
+        td = fleet.step(td.set("action", torch.zeros(3, 1)))["next"]
+        assert td["system", "unstable"].tolist() == [False, True, False]
+    assert (td["observation"][[0, 2], 0] < 1.0).all()  # the others fell
