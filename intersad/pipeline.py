@@ -15,7 +15,7 @@ from pathlib import Path
 import torch
 from omegaconf import DictConfig, OmegaConf
 
-from intersad import report
+from intersad import config, report
 from intersad.checkpoint import Checkpointer
 from intersad.config import ConfigError
 from intersad.probe_search import SearchResult, SearchSchedule, search_probe
@@ -78,17 +78,10 @@ def config_changes(old: dict, new: dict, free=RESUME_FREE) -> list[str]:
 
 def training_seeds(seeds, base: int = 0) -> list[int]:
     """``train.seeds``: a count ``k`` (the seeds ``base .. base + k - 1``) or an explicit list of seeds."""
-    if isinstance(seeds, bool):
-        raise ValueError(f"train.seeds must be a count or a list of ints, got {seeds!r}")
-    if isinstance(seeds, int):
-        if seeds < 1:
-            raise ValueError(f"train.seeds={seeds} must be a count >= 1 or a list of seeds")
-        return list(range(base, base + seeds))
-    seeds = list(seeds)
-    ints = all(isinstance(s, int) and not isinstance(s, bool) for s in seeds)
-    if not seeds or not ints or len(set(seeds)) != len(seeds):
-        raise ValueError(f"train.seeds={seeds!r} must be a count >= 1 or a non-empty list of distinct ints")
-    return seeds
+    problem = config.seeds(seeds)
+    if problem:
+        raise ConfigError(f"train.seeds={seeds}: {problem}")
+    return list(range(base, base + seeds)) if isinstance(seeds, int) else list(seeds)
 
 
 class Run:
@@ -140,10 +133,7 @@ class Run:
         settings it is trained under (``config.json``), which a later resume must share."""
         directory = self._seed_dir(self.dir / "checkpoints", name, seed)
         if not (directory / "config.json").exists():
-            directory.mkdir(parents=True, exist_ok=True)
-            tmp = directory / "config.json.tmp"
-            tmp.write_text(json.dumps(self.config, indent=1, default=str))
-            tmp.replace(directory / "config.json")
+            report.write_json(directory / "config.json", self.config)
         return Checkpointer(directory, body=self.kind, config=self.config)
 
     @staticmethod

@@ -12,7 +12,6 @@ A bad checkpoint or option prints one line (``error: ...``) and exits with statu
 """
 
 import argparse
-import sys
 from pathlib import Path
 
 import numpy as np
@@ -20,7 +19,7 @@ from omegaconf import OmegaConf
 
 from components.users import make_users
 from intersad.checkpoint import load_checkpoint
-from intersad.config import ConfigError
+from intersad.config import ConfigError, one_line_errors
 from intersad.evaluation import Method, probe, score, unstable_systems
 from intersad.fleet import make_fleet
 from intersad.metrics import detection_metrics
@@ -55,15 +54,8 @@ def resolve_paths(config: dict, base: Path | None) -> dict:
     return config
 
 
+@one_line_errors
 def main(argv=None) -> dict:
-    try:
-        return _main(argv)
-    except (ConfigError, FileNotFoundError) as e:
-        print(f"error: {e}", file=sys.stderr)
-        sys.exit(2)
-
-
-def _main(argv=None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("checkpoint")
     parser.add_argument("--systems", type=int, default=1000)
@@ -88,7 +80,10 @@ def _main(argv=None) -> dict:
         raise ConfigError(f"--set {args.set}: {' '.join(str(e).split())}") from e
     modules, test = state["modules"], config["test"]
     ratio = test["anomaly_ratio"] if args.anomaly_ratio is None else args.anomaly_ratio
-    fleet = make_systems(config, args.systems, ratio, args.seed)
+    try:
+        fleet = make_systems(config, args.systems, ratio, args.seed)
+    except FileNotFoundError as e:  # a model file of the user simulator
+        raise ConfigError(f"env.weights_dir={config['env'].get('weights_dir')}: {e}") from e
     encoder = getattr(modules.get("model_loss"), "encoder", None)  # a searched probe has no encoder
     detector = args.detector or state["extra"].get("detector") or test["detector"]  # a search chose its own
     method = Method("checkpoint", modules["policy"], detector,

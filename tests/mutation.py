@@ -114,19 +114,22 @@ class _Mutator(ast.NodeTransformer):
         node.body = [self.visit(s) for s in node.body]
         return node
 
-    def visit_BinOp(self, node):
+    def _swap_op(self, node, swaps: dict, suffix: str = ""):
+        """Visit ``node``'s children, then offer its operator swapped (``+ -> -``) as a mutation point."""
         self.generic_visit(node)
-        new = _BIN.get(type(node.op))
-        if new and self._point(node, f"{_SYMBOL[type(node.op)]} -> {_SYMBOL[new]}"):
+        new = swaps.get(type(node.op))
+        if new and self._point(node, f"{_SYMBOL[type(node.op)]}{suffix} -> {_SYMBOL[new]}{suffix}"):
             node.op = new()
         return node
 
+    def visit_BinOp(self, node):
+        return self._swap_op(node, _BIN)
+
     def visit_AugAssign(self, node):
-        self.generic_visit(node)
-        new = _BIN.get(type(node.op))
-        if new and self._point(node, f"{_SYMBOL[type(node.op)]}= -> {_SYMBOL[new]}="):
-            node.op = new()
-        return node
+        return self._swap_op(node, _BIN, suffix="=")
+
+    def visit_BoolOp(self, node):
+        return self._swap_op(node, _BOOL)
 
     def visit_Compare(self, node):
         self.generic_visit(node)
@@ -134,13 +137,6 @@ class _Mutator(ast.NodeTransformer):
             new = _CMP[type(op)]
             if self._point(node, f"{_SYMBOL[type(op)]} -> {_SYMBOL[new]}"):
                 node.ops[k] = new()
-        return node
-
-    def visit_BoolOp(self, node):
-        self.generic_visit(node)
-        new = _BOOL[type(node.op)]
-        if self._point(node, f"{_SYMBOL[type(node.op)]} -> {_SYMBOL[new]}"):
-            node.op = new()
         return node
 
     def visit_UnaryOp(self, node):
