@@ -22,9 +22,11 @@ through the actions is untouched. Nothing here reads the ``keys.SYSTEM`` sub-tre
 from __future__ import annotations
 
 import torch
+import torch.nn.functional as F
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModule
 from torch import nn
+from torch._C._functorch import is_batchedtensor
 from torchrl.modules import MLP
 
 from intersad import keys
@@ -67,15 +69,40 @@ class _RecurrentSeq(nn.Module):
                 nn.init.zeros_(layer.bias)
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return _apply_on_sequences(lambda s: self.output_layer(self.rnn(self.input_layer(s))[0]), x)
+        return _apply_on_sequences(lambda s: self.output_layer(self._recur(self.input_layer(s))), x)
+
+    def _recur(self, x: torch.Tensor) -> torch.Tensor:
+        if not is_batchedtensor(self.rnn.weight_hh_l0):
+            return self.rnn(x)[0]
+        # Under torch.vmap (a population's stacked weights, intersad.population) torch's fused RNN
+        # kernel has no batching rule: the same recurrence, step by step, which vmap batches.
+        gates_x = F.linear(x, self.rnn.weight_ih_l0, self.rnn.bias_ih_l0)
+        h, c, out = x.new_zeros(x.shape[0], self.rnn.hidden_size), None, []
+        for t in range(x.shape[1]):
+            h, c = self._cell(gates_x[:, t], F.linear(h, self.rnn.weight_hh_l0, self.rnn.bias_hh_l0), h, c)
+            out.append(h)
+        return torch.stack(out, 1)
 
 
 class LSTMSeq(_RecurrentSeq):
     rnn_class = nn.LSTM
 
+    @staticmethod
+    def _cell(gates_x, gates_h, h, c):  # nn.LSTM's gates i, f, g, o
+        i, f, g, o = (gates_x + gates_h).chunk(4, -1)
+        c = torch.sigmoid(i) * torch.tanh(g) if c is None else torch.sigmoid(f) * c + torch.sigmoid(i) * torch.tanh(g)
+        return torch.sigmoid(o) * torch.tanh(c), c
+
 
 class GRUSeq(_RecurrentSeq):
     rnn_class = nn.GRU
+
+    @staticmethod
+    def _cell(gates_x, gates_h, h, c):  # nn.GRU's gates r, z, n
+        (xr, xz, xn), (hr, hz, hn) = gates_x.chunk(3, -1), gates_h.chunk(3, -1)
+        r, z = torch.sigmoid(xr + hr), torch.sigmoid(xz + hz)
+        n = torch.tanh(xn + r * hn)
+        return (1 - z) * n + z * h, None
 
 
 class MLPSeq(nn.Module):

@@ -53,9 +53,13 @@ class Checkpointer:
     def exists(self) -> bool:
         return self.path.exists()
 
-    def save(self, *, iteration: int, modules: dict, optimizers: dict, env=None, buffer=None, done=False,
-             extra: dict | None = None, replay_data: bool = False) -> None:
-        """Write the checkpoint atomically; ``replay_data`` also copies the buffer's trajectories into it."""
+    def save(self, **kw) -> None:
+        """Write the checkpoint (``snapshot``'s arguments) atomically."""
+        atomic_save(self.snapshot(**kw), self.path)
+
+    def snapshot(self, *, iteration: int, modules: dict, optimizers: dict, env=None, buffer=None, done=False,
+                 extra: dict | None = None, replay_data: bool = False) -> dict:
+        """What the checkpoint holds now; ``replay_data`` also copies the buffer's trajectories into it."""
         self.directory.mkdir(parents=True, exist_ok=True)
         state = {
             "body": self.body,
@@ -72,14 +76,17 @@ class Checkpointer:
         }
         if buffer is not None and not replay_data and len(buffer):
             buffer.dumps(replay_dump_dir(buffer))  # the storage's metadata; its data is already in place
-        atomic_save(state, self.path)
+        return state
 
     def load(self) -> dict:
         return load_checkpoint(self.path, body=self.body)
 
     def restore(self, *, modules: dict, optimizers: dict, env=None, buffer=None) -> dict:
         """Load the saved state into live objects; returns the checkpoint dict."""
-        state = self.load()
+        return self.apply(self.load(), modules=modules, optimizers=optimizers, env=env, buffer=buffer)
+
+    def apply(self, state: dict, *, modules: dict, optimizers: dict, env=None, buffer=None) -> dict:
+        """Put a ``snapshot`` back into live objects."""
         for name, module in modules.items():
             module.load_state_dict(state["state_dicts"][name])
         for name, optimizer in optimizers.items():

@@ -253,10 +253,7 @@ class FleetEnv(SystemsEnv):
         return torch.from_numpy(self._sim.reset(systems, slots.numpy(), states))
 
     def _step_systems(self, action: torch.Tensor):
-        obs, reward, unstable = self._sim.step(action.detach().cpu().numpy().astype(np.float64))
-        # cast in numpy: a torch op costs ~10x more than numpy's right after a physics step
-        obs, reward = obs.astype(np.float32), reward.astype(np.float32)
-        return torch.from_numpy(obs), torch.from_numpy(reward), torch.from_numpy(unstable)
+        return step_backend(self._sim, action)
 
     def _initial_states(self, systems: np.ndarray) -> np.ndarray:
         if self.reset_mode == "paper":
@@ -305,6 +302,14 @@ class FleetEnv(SystemsEnv):
         return factories
 
 
+def step_backend(sim, action: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """One control step of a backend's probed systems: float32 observations and rewards, unstable flags."""
+    obs, reward, unstable = sim.step(action.detach().cpu().numpy().astype(np.float64))
+    # cast in numpy: a torch op costs ~10x more than numpy's right after a physics step
+    obs, reward = obs.astype(np.float32), reward.astype(np.float32)
+    return torch.from_numpy(obs), torch.from_numpy(reward), torch.from_numpy(unstable)
+
+
 # ---------------------------------------------------------------------------- fast backend
 def _models_without_actuation(models) -> list[mujoco.MjModel]:
     """Per model, a copy with actuation disabled: dm_control's after-reset forward runs that way."""
@@ -339,7 +344,7 @@ class _FastBackend:
     """
 
     def __init__(self, body: Body, layout: Layout, models, frame_skip: int, num_probe: int, nthread: int):
-        self.body, self.layout, self.models, self.frame_skip = body, layout, models, frame_skip
+        self.body, self.layout, self.models, self.frame_skip, self.nthread = body, layout, models, frame_skip, nthread
         self.models_reset = _models_without_actuation(models)
         self.batch = Batch(models[0], nsim=num_probe, nthread=nthread, persistent=True)
         self.slot_models = [models[0]] * num_probe

@@ -20,7 +20,7 @@ from intersad.checkpoint import Checkpointer
 from intersad.config import ConfigError
 from intersad.probe_search import SearchResult, SearchSchedule, search_probe
 from intersad.tracking import make_logger
-from intersad.training import TrainSchedule, train
+from intersad.training import Member, TrainSchedule, train_population
 
 
 @dataclass(frozen=True)
@@ -145,6 +145,21 @@ class Run:
         base = Path(self.cfg.replay.scratch_dir) if self.cfg.replay.scratch_dir else self.dir / "replay"
         return self._seed_dir(base, variant.name, seed) / "storage"
 
+    def _schedule(self) -> TrainSchedule:
+        t = self.cfg.train
+        return TrainSchedule(
+            iterations=t.iterations, warmup=t.warmup, lr_model=t.lr_model, lr_policy=t.lr_policy,
+            grad_clip=t.grad_clip, checkpoint_every=t.checkpoint_every, log_every=t.log_every,
+            select_every=t.select_every,
+        )
+
+    def _member(self, variant: Variant, seed: int | None, *, env, policy, model_loss, sen_loss, buffer,
+                on_first_batch=None, select=None) -> Member:
+        return Member(env=env, policy=policy, model_loss=model_loss, sen_loss=sen_loss if variant.sen else None,
+                      buffer=buffer if variant.erm else None, checkpointer=self.checkpointer(variant.name, seed),
+                      name=variant.name if seed is None else f"{variant.name}/seed{seed}",
+                      on_first_batch=on_first_batch, select=select)
+
     def train(self, variant: Variant, *, env, policy, model_loss, sen_loss, buffer, seed: int | None = None,
               on_first_batch=None, select=None) -> dict:
         """Train one variant, resuming from its checkpoint in this run directory if there is one.
@@ -153,19 +168,31 @@ class Run:
         the encoder's observation normaliser); ``select(policy)`` is ``training.train``'s
         label-free policy selection, every ``train.select_every`` iterations. ``seed`` keeps each
         training seed's checkpoint apart."""
-        t = self.cfg.train
-        schedule = TrainSchedule(
-            iterations=t.iterations, warmup=t.warmup, lr_model=t.lr_model, lr_policy=t.lr_policy,
-            grad_clip=t.grad_clip, checkpoint_every=t.checkpoint_every, log_every=t.log_every,
-            select_every=t.select_every,
-        )
-        return train(
-            env=env, policy=policy, model_loss=model_loss, sen_loss=sen_loss if variant.sen else None,
-            buffer=buffer if variant.erm else None, schedule=schedule,
-            checkpointer=self.checkpointer(variant.name, seed), logger=self.logger,
-            name=variant.name if seed is None else f"{variant.name}/seed{seed}", progress=self.progress,
-            on_first_batch=on_first_batch, select=select,
-        )
+        m = self._member(variant, seed, env=env, policy=policy, model_loss=model_loss, sen_loss=sen_loss,
+                         buffer=buffer, on_first_batch=on_first_batch, select=select)
+        return train_population([m], schedule=self._schedule(), logger=self.logger, progress=self.progress)[0]
+
+    def train_population(self, variant: Variant, members: dict[int, dict]) -> None:
+        """Train one variant for several seeds at once, ``{seed: train's keyword arguments}``, as one
+        population (``training.train_population``). Its checkpoint lives beside the seeds' own, named
+        by its seeds; once every seed's own checkpoint is written it goes. A seed whose own checkpoint
+        is done is loaded, not trained again."""
+        members = {seed: self._member(variant, seed, **kw) for seed, kw in members.items()}
+
+        def population(seeds):
+            directory = self._seed_dir(self.dir / "checkpoints", variant.name, None)
+            return Checkpointer(directory / f"population_seeds{'-'.join(map(str, seeds))}", body=self.kind,
+                                config=self.config)
+
+        if not population(members).exists():  # an interrupted population resumes whole
+            for seed, m in list(members.items()):
+                if m.checkpointer.exists() and m.checkpointer.load()["done"]:
+                    train_population([m], schedule=self._schedule(), progress=False)  # loads it
+                    del members[seed]
+        if members:
+            checkpointer = population(members) if len(members) > 1 else None
+            train_population(list(members.values()), schedule=self._schedule(), checkpointer=checkpointer,
+                             logger=self.logger, progress=self.progress)
 
     def search(self, name: str, *, objective, horizon: int, action_dim: int, seed: int | None = None) -> SearchResult:
         """Search a probe for ``objective`` (``probe_search.search_probe`` with ``cfg.search``),

@@ -19,6 +19,7 @@ def make_trajectory_buffer(
     batch_size: int = 32,
     device: str | torch.device = "cpu",
     *,
+    seed: int | None = None,
     auto_cleanup: bool | None = None,
 ) -> TensorDictReplayBuffer:
     """``TensorDictReplayBuffer`` over ``LazyMemmapStorage(capacity)`` of ``[T]`` trajectories.
@@ -29,7 +30,9 @@ def make_trajectory_buffer(
     storage (torchrl refuses to overwrite it), except when resuming from it as below.
 
     Samples are uniform with replacement and are moved to ``device`` (the storage itself stays on
-    CPU, which memmap requires).
+    CPU, which memmap requires). With ``seed`` they are drawn from a generator of the buffer's
+    own, not torch's global one, so a run's samples do not depend on what else draws in the
+    process (the members of a population, ``intersad.population``).
 
     Persistence for resuming a run is torchrl's own: ``buffer.dumps(path)`` writes storage,
     writer and sampler state; ``make_trajectory_buffer(...).loads(path)`` restores them. With
@@ -39,7 +42,9 @@ def make_trajectory_buffer(
     per dump): checkpoint a large buffer the zero-copy way.
     """
     storage = LazyMemmapStorage(int(capacity), scratch_dir=scratch_dir, auto_cleanup=auto_cleanup)
-    buffer = TensorDictReplayBuffer(storage=storage, batch_size=int(batch_size))
+    generator = None if seed is None else torch.Generator().manual_seed(int(seed))
+    buffer = TensorDictReplayBuffer(storage=storage, batch_size=int(batch_size), generator=generator)
+    buffer.generator = generator  # torchrl keeps it privately; a checkpoint saves its state
     if torch.device(device).type != "cpu":
         buffer.append_transform(DeviceCastTransform(device, orig_device="cpu"))
     return buffer
@@ -55,7 +60,9 @@ def replay_state(buffer: TensorDictReplayBuffer, with_data: bool) -> dict:
     """
     n = len(buffer)
     data = buffer.storage.get(torch.arange(n)).clone() if with_data and n else None
-    return {"len": n, "writer": buffer.writer.state_dict(), "data": data, "with_data": with_data}
+    generator = getattr(buffer, "generator", None)
+    return {"len": n, "writer": buffer.writer.state_dict(), "data": data, "with_data": with_data,
+            "generator": None if generator is None else generator.get_state()}
 
 
 def load_replay_state(buffer: TensorDictReplayBuffer, state: dict, dump_dir=None) -> None:
@@ -68,3 +75,5 @@ def load_replay_state(buffer: TensorDictReplayBuffer, state: dict, dump_dir=None
     # checkpoint's length and cursor are the truth; slots past them are ignored and rewritten.
     buffer.storage._len = state["len"]
     buffer.writer.load_state_dict(state["writer"])
+    if state.get("generator") is not None:
+        buffer.generator.set_state(state["generator"])

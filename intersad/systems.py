@@ -192,7 +192,10 @@ class SystemsEnv(EnvBase):
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         action = tensordict[keys.ACTION]
         self._check_action(action)
-        obs, reward, unstable = self._step_systems(action)
+        return self._after_step(*self._step_systems(action))
+
+    def _after_step(self, obs: torch.Tensor, reward: torch.Tensor, unstable: torch.Tensor) -> TensorDictBase:
+        """The step's output once the systems moved: reward anomaly, step count, instability, noise."""
         if self.reward_anomaly is not None:
             reward = self.reward_anomaly(reward, self._slots, self._steps, self._generator)
         self._steps += 1

@@ -15,15 +15,21 @@ from __future__ import annotations
 import math
 import shutil
 from dataclasses import dataclass
+from typing import Callable
 
 import torch
 from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
 from torchrl._utils import timeit
 from torchrl.collectors import Collector
+from torchrl.data import TensorDictReplayBuffer
+from torchrl.envs import EnvBase
+from torchrl.objectives import LossModule
 from tqdm import tqdm
 
 from intersad import keys
-from intersad.checkpoint import Checkpointer, replay_dump_dir
+from intersad.checkpoint import Checkpointer, atomic_save, replay_dump_dir
+from intersad.population import PopulationFleet, StackedModules, StackedPolicy
 from intersad.tracking import rewind
 
 
@@ -64,7 +70,27 @@ class TrainSchedule:
 
 
 def _loss_sum(loss_td: TensorDictBase) -> torch.Tensor:
-    return sum(v for k, v in loss_td.items() if k.startswith("loss_"))
+    # a population's losses are [K]: their sum's gradient is each member's own on its own parameters
+    return sum(v.sum() for k, v in loss_td.items() if k.startswith("loss_"))
+
+
+@dataclass
+class Member:
+    """What one trained model brings to the loop: ``train``'s arguments of that name, for one seed."""
+
+    env: EnvBase
+    policy: TensorDictModuleBase
+    model_loss: LossModule
+    sen_loss: LossModule | None = None
+    buffer: TensorDictReplayBuffer | None = None
+    checkpointer: Checkpointer | None = None
+    name: str = "InterSAD"
+    on_first_batch: Callable | None = None
+    select: Callable | None = None
+
+    @property
+    def modules(self) -> dict:
+        return {"policy": self.policy, "model_loss": self.model_loss}
 
 
 def train(
@@ -103,93 +129,238 @@ def train(
 
     Returns: the last iteration's metrics.
     """
-    model_optim = torch.optim.Adam(model_loss.parameters(), lr=schedule.lr_model)
-    policy_optim = torch.optim.Adam(policy.parameters(), lr=schedule.lr_policy)
-    modules = {"policy": policy, "model_loss": model_loss}
-    optimizers = {"model": model_optim, "policy": policy_optim}
+    member = Member(env, policy, model_loss, sen_loss, buffer, checkpointer, name, on_first_batch, select)
+    return train_population([member], schedule=schedule, logger=logger, progress=progress)[0]
+
+
+class _Solo:
+    """One member's own modules, called as they are (the interface of ``StackedModules``)."""
+
+    k = 1
+
+    def __init__(self, member: Member):
+        self.modules = {**member.modules, "sen_loss": member.sen_loss}
+
+    def parameters(self, name):
+        return list(self.modules[name].parameters())
+
+    def call(self, name, td):
+        return self.modules[name](td)
+
+    def clip_grad_norm_(self, params, max_norm):
+        return torch.nn.utils.clip_grad_norm_(params, max_norm)
+
+    def write_back(self):
+        pass
+
+    def pull(self):
+        pass
+
+    def optimizer_state(self, optimizer, k):
+        return optimizer.state_dict()
+
+    def load_optimizer_states(self, optimizer, states):
+        optimizer.load_state_dict(states[0])
+
+
+class _MemberOptimizer:
+    """Member k's view of a (possibly stacked) optimizer, for its checkpoint."""
+
+    def __init__(self, nets, optimizer, k):
+        self.nets, self.optimizer, self.k = nets, optimizer, k
+
+    def state_dict(self):
+        return self.nets.optimizer_state(self.optimizer, self.k)
+
+
+def train_population(
+    members: list[Member],
+    *,
+    schedule: TrainSchedule,
+    checkpointer: Checkpointer | None = None,
+    logger=None,
+    progress: bool = True,
+    nthread: int | None = None,
+) -> list[dict]:
+    """Train K members in one loop, as one batch: ``train`` for each, at once (``intersad.population``).
+
+    Member k sees exactly what it sees trained alone with ``train``: its own fleet (its systems,
+    initial states and noise), replay buffer (seed it: ``make_trajectory_buffer(seed=...)``),
+    optimiser state, warm-up, selection and checkpoints. One member is trained by ``train``'s own
+    path (its modules called directly). With K > 1 the members' fleets must be fast-backend
+    ``FleetEnv``s (they are joined into one ``PopulationFleet``), their networks of one
+    architecture (stacked, ``StackedModules``), and their policies deterministic: exploration
+    noise drawn from torch's global generator would be shared between members.
+
+    Args:
+        members: one ``Member`` per trained model, all with or all without SEN and replay.
+        checkpointer: with K > 1, where the population's checkpoint goes (every member's state in
+            one file, written atomically); needed when the members have checkpointers. A member's
+            own checkpoint is written at the end, the same file ``train`` writes.
+        nthread: threads of the population's physics batch (default: the first fleet's).
+
+    Returns: each member's last-iteration metrics.
+    """
+    K = len(members)
+    _check_members(members, checkpointer)
+    sen, replay = members[0].sen_loss is not None, members[0].buffer is not None
+    if K == 1:
+        nets, env, policy = _Solo(members[0]), members[0].env, members[0].policy
+        checkpointer = members[0].checkpointer
+    else:
+        nets = StackedModules([{**m.modules, **({"sen_loss": m.sen_loss} if sen else {})} for m in members])
+        env, policy = PopulationFleet([m.env for m in members], nthread=nthread), StackedPolicy(nets)
+    # fused: one kernel per step instead of a few per parameter (same update, ~3x cheaper on CPU)
+    model_optim = torch.optim.Adam(nets.parameters("model_loss"), lr=schedule.lr_model, fused=True)
+    policy_optim = torch.optim.Adam(nets.parameters("policy"), lr=schedule.lr_policy, fused=True)
+    stored = list(members[0].model_loss.in_keys)  # what the buffer keeps of a trajectory: what the model reads
+
+    def member_batch(td, k):
+        return td if K == 1 else td[k]
 
     # A ring buffer that wraps overwrites slots a checkpoint still needs: it is saved with its data.
-    wraps = buffer is not None and buffer.storage.max_size < schedule.iterations * env.batch_size.numel()
-    on_disk = buffer is not None and getattr(buffer.storage, "scratch_dir", None) is not None
-    if checkpointer is not None and on_disk and (wraps or not checkpointer.exists()):
-        # a storage no checkpoint reads in place (a fresh start's, or one refilled from the checkpoint's
-        # copy) is a killed run's leftover: it goes, as torchrl will not write over it
-        shutil.rmtree(replay_dump_dir(buffer), ignore_errors=True)
-    start, best = 0, {"score": float("inf"), "policy": None, "iteration": None}
-    if checkpointer is not None and checkpointer.exists():
-        state = checkpointer.restore(modules=modules, optimizers=optimizers, env=env, buffer=buffer)
-        start, best = state["iteration"], state.get("extra", {}).get("selection", best)
-    rewind(logger, name, start)  # what a killed run logged after its checkpoint is logged again
+    wraps = replay and members[0].buffer.storage.max_size < schedule.iterations * members[0].env.batch_size.numel()
+    resuming = checkpointer is not None and checkpointer.exists()
+    for m in members:
+        on_disk = replay and getattr(m.buffer.storage, "scratch_dir", None) is not None
+        if m.checkpointer is not None and on_disk and (wraps or not resuming):
+            # a storage no checkpoint reads in place (a fresh start's, or one refilled from the checkpoint's
+            # copy) is a killed run's leftover: it goes, as torchrl will not write over it
+            shutil.rmtree(replay_dump_dir(m.buffer), ignore_errors=True)
+    start, best = 0, [{"score": float("inf"), "policy": None, "iteration": None} for _ in members]
+    if resuming:
+        saved = checkpointer.load()
+        states = [saved] if K == 1 else saved["members"]
+        for m, state in zip(members, states):
+            m.checkpointer.apply(state, modules=m.modules, optimizers={}, env=m.env, buffer=m.buffer)
+        nets.pull()
+        nets.load_optimizer_states(model_optim, [s["optimizers"]["model"] for s in states])
+        nets.load_optimizer_states(policy_optim, [s["optimizers"]["policy"] for s in states])
+        start = saved["iteration"]
+        best = [s.get("extra", {}).get("selection", b) for s, b in zip(states, best)]
+    for m in members:
+        rewind(logger, m.name, start)  # what a killed run logged after its checkpoint is logged again
     remaining = schedule.iterations - start
-    metrics: dict = {}
     if remaining <= 0:
-        return metrics
+        if K > 1:
+            _write_members(members, saved["members"], checkpointer)  # killed after the population's last save
+        return [{} for _ in members]
 
-    frames = env.batch_size.numel() * env.horizon
+    frames = env.batch_size.numel() * members[0].env.horizon
     # The collector steps the very policy object SEN updates (same process, same device), so no
     # weight synchronisation is needed between iterations.
-    collector = Collector(env, policy, frames_per_batch=frames, total_frames=frames * remaining, trust_policy=True)
+    # device given: the collector then skips a device cast of its whole tensordict on every step
+    collector = Collector(env, policy, frames_per_batch=frames, total_frames=frames * remaining, trust_policy=True,
+                          device=env.device)
     if start:  # building the collector ran the policy once (exploration noise and all): back to the checkpoint's RNG
-        torch.set_rng_state(state["torch_rng"])
+        torch.set_rng_state(states[0]["torch_rng"])
 
-    def update(loss_module, optimizer, params, data):
+    def update(name, optimizer, params, data):
         optimizer.zero_grad(set_to_none=True)
-        loss_td = loss_module(data)
+        loss_td = nets.call(name, data)
         _loss_sum(loss_td).backward()
-        torch.nn.utils.clip_grad_norm_(params, schedule.grad_clip)
+        nets.clip_grad_norm_(params, schedule.grad_clip)
         optimizer.step()
         return loss_td.detach()
 
-    model_params = list(model_loss.parameters())
-    policy_params = list(policy.parameters())
-    bar = tqdm(total=schedule.iterations, initial=start, desc=name, disable=not progress, dynamic_ncols=True)
+    def save(iteration, last):
+        nets.write_back()
+        snapshots = [m.checkpointer.snapshot(
+            iteration=iteration, modules=m.modules, env=m.env, buffer=m.buffer, done=last,
+            optimizers={"model": _MemberOptimizer(nets, model_optim, k),
+                        "policy": _MemberOptimizer(nets, policy_optim, k)},
+            extra={"selection": best[k]}, replay_data=wraps) for k, m in enumerate(members)]
+        if K == 1:
+            atomic_save(snapshots[0], checkpointer.path)
+            return
+        atomic_save({**snapshots[0], "modules": {}, "state_dicts": {}, "members": snapshots}, checkpointer.path)
+        if last:
+            _write_members(members, snapshots, checkpointer)
+
+    model_params, policy_params = nets.parameters("model_loss"), nets.parameters("policy")
+    label = members[0].name if K == 1 else f"{members[0].name} x{K}"
+    bar = tqdm(total=schedule.iterations, initial=start, desc=label, disable=not progress, dynamic_ncols=True)
+    metrics: list[dict] = [{} for _ in members]
     try:
         for iteration, batch in enumerate(collector, start=start + 1):
-            batch = batch.exclude(keys.SYSTEM)  # labels stay out of every loss and the buffer
-            if iteration == 1 and on_first_batch is not None:
-                on_first_batch(batch)
+            batch = batch.exclude(keys.SYSTEM, (keys.NEXT, keys.SYSTEM))  # labels stay out of every loss and the buffer
+            if iteration == 1:
+                for k, m in enumerate(members):
+                    if m.on_first_batch is not None:
+                        m.on_first_batch(member_batch(batch, k))
+                nets.pull()  # what on_first_batch set in a member's modules (its normaliser)
             with timeit("train/model"):
-                if buffer is not None:
-                    buffer.extend(batch)
-                    model_batch = buffer.sample()
+                if replay:
+                    for k, m in enumerate(members):
+                        m.buffer.extend(member_batch(batch, k).select(*stored))
+                    samples = [m.buffer.sample() for m in members]
+                    model_batch = samples[0] if K == 1 else torch.stack(samples)
                 else:
                     model_batch = batch
-                model_td = update(model_loss, model_optim, model_params, model_batch)
-            sen_td, sen_active = None, sen_loss is not None and iteration > schedule.warmup
+                model_td = update("model_loss", model_optim, model_params, model_batch)
+            sen_td, sen_active = None, sen and iteration > schedule.warmup
             if sen_active:
                 with timeit("train/sen"):
-                    sen_td = update(sen_loss, policy_optim, policy_params, batch)
-            elif sen_loss is not None:  # warm-up: no update, but the bar still shows the embedding spread
+                    sen_td = update("sen_loss", policy_optim, policy_params, batch)
+            elif sen:  # warm-up: no update, but the bar still shows the embedding spread
                 with torch.no_grad():
-                    sen_td = sen_loss(batch)
+                    sen_td = nets.call("sen_loss", batch)
 
-            metrics = {f"{name}/{k}": v.item() for k, v in model_td.items() if v.numel() == 1}
-            if sen_td is not None:
-                metrics.update({f"{name}/{k}": v.item() for k, v in sen_td.items() if v.numel() == 1})
-            metrics[f"{name}/task_reward"] = batch["next", keys.REWARD].mean().item()
-            if select is not None and sen_active and schedule.select_every and iteration % schedule.select_every == 0:
-                score = float(select(policy))
-                metrics[f"{name}/select"] = score
-                if score < best["score"]:
-                    best = {"score": score, "iteration": iteration,
-                            "policy": {k: v.clone() for k, v in policy.state_dict().items()}}
+            reward = batch["next", keys.REWARD].reshape(K, -1).mean(1)
+            for k, m in enumerate(members):
+                metrics[k] = {f"{m.name}/{key}": v.reshape(K)[k].item()
+                              for td in (model_td, sen_td) if td is not None for key, v in td.items() if v.numel() == K}
+                metrics[k][f"{m.name}/task_reward"] = reward[k].item()
+            if sen_active and schedule.select_every and iteration % schedule.select_every == 0 and members[0].select:
+                nets.write_back()
+                for k, m in enumerate(members):
+                    score = float(m.select(m.policy))
+                    metrics[k][f"{m.name}/select"] = score
+                    if score < best[k]["score"]:
+                        best[k] = {"score": score, "iteration": iteration,
+                                   "policy": {n: v.clone() for n, v in m.policy.state_dict().items()}}
             bar.update(1)
-            bar.set_postfix({k.rsplit("/", 1)[1]: f"{v:.4g}" for k, v in metrics.items()}, refresh=False)
+            short = [{key.rsplit("/", 1)[1]: v for key, v in d.items()} for d in metrics]
+            shown = {key: sum(d[key] for d in short) / K for key in short[0]}  # the members' mean
+            bar.set_postfix({key: f"{v:.4g}" for key, v in shown.items()}, refresh=False)
             if logger is not None and iteration % schedule.log_every == 0:
-                for key, value in metrics.items():
-                    logger.log_scalar(key, value, step=iteration)
+                for member_metrics in metrics:
+                    for key, value in member_metrics.items():
+                        logger.log_scalar(key, value, step=iteration)
             last = iteration == schedule.iterations
-            if last and best["policy"] is not None:
-                policy.load_state_dict(best["policy"])
-                metrics[f"{name}/selected_iteration"] = best["iteration"]
+            if last:
+                nets.write_back()
+                for k, m in enumerate(members):
+                    if best[k]["policy"] is not None:
+                        m.policy.load_state_dict(best[k]["policy"])
+                        metrics[k][f"{m.name}/selected_iteration"] = best[k]["iteration"]
             if checkpointer is not None and (
                 last or (schedule.checkpoint_every and iteration % schedule.checkpoint_every == 0)
             ):
-                checkpointer.save(
-                    iteration=iteration, modules=modules, optimizers=optimizers, env=env, buffer=buffer, done=last,
-                    extra={"selection": best}, replay_data=wraps,
-                )
+                save(iteration, last)
     finally:
         bar.close()
         collector.shutdown()
     return metrics
+
+
+def _check_members(members: list[Member], checkpointer) -> None:
+    if not members:
+        raise ValueError("train_population needs at least one member")
+    for field in ("sen_loss", "buffer", "checkpointer", "on_first_batch", "select"):
+        given = [getattr(m, field) is not None for m in members]
+        if any(given) and not all(given):
+            raise ValueError(f"members differ in whether they have a {field}: {given}")
+    names = [m.name for m in members]
+    if len(set(names)) != len(names):
+        raise ValueError(f"members need distinct names (their metric prefixes), got {names}")
+    if len(members) > 1 and (members[0].checkpointer is None) != (checkpointer is None):
+        raise ValueError("a population with member checkpointers needs its own checkpointer, and only then")
+
+
+def _write_members(members: list[Member], snapshots: list[dict], population: Checkpointer) -> None:
+    """Each member's own checkpoint, from the population's done one: what ``train`` alone would have
+    written. The population's file then goes: everything it held is in the members' files."""
+    for m, snapshot in zip(members, snapshots):
+        atomic_save(snapshot, m.checkpointer.path)
+    population.path.unlink()

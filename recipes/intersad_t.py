@@ -10,6 +10,7 @@ component by changing the line that builds it.
 """
 
 import hydra
+import torch
 from omegaconf import DictConfig
 
 from components.detectors import DETECTORS
@@ -53,7 +54,7 @@ RULES = {
     "proxy.num_normal": integer(min=2), "proxy.per_group": integer(min=1), "proxy.draws": integer(min=1),
     **{f"proxy.{kind}": optional(interval) for kind in KINDS},
     "proxy.detectors": subset(*DETECTORS, min_len=1), "proxy.seed_offset": integer(min=0),
-    "sen.form": choice(*SEN_FORMS), "model.normalize_obs": boolean,
+    "train.population": boolean, "sen.form": choice(*SEN_FORMS), "model.normalize_obs": boolean,
     "baselines.random": boolean, "baselines.paper_loop": boolean, "baselines.ddpg": boolean,
     "baselines.ablations": subset(*ABLATIONS), "baselines.ddpg_iterations": integer(min=1),
     "baselines.ddpg_updates": integer(min=0), "baselines.ddpg_checkpoint_every": integer(min=1),
@@ -121,27 +122,6 @@ def main(cfg: DictConfig) -> None:
             methods.append(Method("RS-selected", found.rs_selected, sensitivity.best_detector(found.rs_selected)[0],
                                   feature, seed=seed))
 
-        # The paper's loop and its ablations: SEN moves a policy, reconstruction trains the encoder-decoder.
-        # Policy selection probes every training system at once (normal systems only, no labels).
-        select_fleet = train_fleet(seed, num_probe=None)
-        paper = variants("InterSAD-T", cfg.baselines.ablations, full_name="InterSAD-T (paper loop)")
-        for variant in paper if cfg.baselines.paper_loop else []:
-            pi, enc = policy(), encoder()
-            dec = make_decoder("lstm", obs_dim, action_dim, hidden=cfg.model.hidden, embed_dim=cfg.model.embed_dim)
-            run.train(
-                variant,
-                seed=seed,
-                env=train_fleet(seed),
-                policy=pi,
-                model_loss=ReconstructionLoss(enc, dec),
-                sen_loss=SENLoss(pi, enc, form=cfg.sen.form),
-                buffer=make_trajectory_buffer(cfg.replay.capacity, scratch_dir=run.replay_storage(variant, seed),
-                                              batch_size=cfg.train.batch_size),
-                on_first_batch=enc.fit_normalizer if cfg.model.normalize_obs else None,
-                # keep the policy under which the (normal) training systems respond most alike
-                select=lambda p, enc=enc: response_spread(select_fleet, p, scale=enc.normalizer.scale),
-            )
-            methods.append(Method(variant.name, pi, detector, feature, encoder=enc, seed=seed))
         if cfg.baselines.ddpg:
             ddpg_actor = train_ddpg(train_fleet(seed), policy(), iterations=cfg.baselines.ddpg_iterations,
                                     updates_per_iteration=cfg.baselines.ddpg_updates, seed=seed,
@@ -150,6 +130,35 @@ def main(cfg: DictConfig) -> None:
             methods.append(Method("DDPG-iForest", ddpg_actor, "iforest", "state", seed=seed))
     if cfg.baselines.random:
         methods += random_probing("RS", cfg.env.horizon, action_dim, "state")
+
+    # The paper's loop and its ablations: SEN moves a policy, reconstruction trains the encoder-decoder.
+    # With train.population a variant's seeds train together, one batch (intersad/population.py).
+    paper = variants("InterSAD-T", cfg.baselines.ablations, full_name="InterSAD-T (paper loop)")
+    for variant in paper if cfg.baselines.paper_loop else []:
+        members = {}
+        for seed in run.seeds:
+            torch.manual_seed(seed)  # the same networks whether the seed trains alone or in a population
+            pi, enc = policy(), encoder()
+            dec = make_decoder("lstm", obs_dim, action_dim, hidden=cfg.model.hidden, embed_dim=cfg.model.embed_dim)
+            # policy selection probes every training system at once (normal systems only, no labels)
+            select_fleet = train_fleet(seed, num_probe=None)
+            members[seed] = dict(
+                env=train_fleet(seed),
+                policy=pi,
+                model_loss=ReconstructionLoss(enc, dec),
+                sen_loss=SENLoss(pi, enc, form=cfg.sen.form),
+                buffer=make_trajectory_buffer(cfg.replay.capacity, scratch_dir=run.replay_storage(variant, seed),
+                                              batch_size=cfg.train.batch_size, seed=seed),
+                on_first_batch=enc.fit_normalizer if cfg.model.normalize_obs else None,
+                # keep the policy under which the (normal) training systems respond most alike
+                select=lambda p, enc=enc, fleet=select_fleet: response_spread(fleet, p, scale=enc.normalizer.scale),
+            )
+            methods.append(Method(variant.name, pi, detector, feature, encoder=enc, seed=seed))
+        if cfg.train.population:
+            run.train_population(variant, members)
+        else:
+            for seed, kw in members.items():
+                run.train(variant, seed=seed, **kw)
 
     # Evaluation: every method on the same test fleets, initial states and noise draws.
     sections = []

@@ -162,9 +162,9 @@ def test_logs_every_log_every_and_checkpoints_every_checkpoint_every_and_at_the_
     logger, saved = _Recorder(), []
 
     class Spy(Checkpointer):
-        def save(self, **kw):
+        def snapshot(self, **kw):
             saved.append(kw["iteration"])
-            super().save(**kw)
+            return super().snapshot(**kw)
 
     env, policy, model_loss, sen = _parts()
     schedule = TrainSchedule(iterations=7, warmup=1, checkpoint_every=3, log_every=2)

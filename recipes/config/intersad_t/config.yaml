@@ -24,6 +24,7 @@ env:                   # the fleet (intersad.fleet.make_fleet)
 
 train:
   seeds: 1            # training seeds: a count (seed, seed+1, ...) or a list; tables pool them
+  population: true     # the paper loop trains its seeds together, one batch (false: one after another)
   num_systems: 100     # training fleet
   contamination: 0.0   # share of defective systems in the training fleet
   batch_size: 32       # B systems probed per iteration

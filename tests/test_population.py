@@ -1,0 +1,186 @@
+"""Population training: K seeds in one loop train as each would alone, and resume exactly."""
+
+import pytest
+import torch
+from tensordict import TensorDict
+
+from components.encoders import make_decoder, make_encoder
+from components.policies import make_policy
+from intersad import keys
+from intersad.checkpoint import Checkpointer
+from intersad.fleet import make_fleet
+from intersad.losses import ReconstructionLoss, SENLoss
+from intersad.population import PopulationFleet, StackedModules
+from intersad.replay import make_trajectory_buffer
+from intersad.training import Member, TrainSchedule, train, train_population
+
+SCHEDULE = dict(iterations=8, warmup=3, select_every=2, checkpoint_every=0, log_every=1)
+
+
+class _Interrupt(Exception):
+    pass
+
+
+def _member(seed, directory=None, encoder="lstm", stop_at=None, **fleet):
+    """A small cheetah member of seed ``seed``; with ``stop_at`` its selection raises at that iteration."""
+    env = make_fleet("cheetah", **{"num_systems": 10, "anomaly_ratio": 0.0, "num_probe": 4, "horizon": 4,
+                                   "obs_noise": 0.02, "seed": seed, **fleet})
+    torch.manual_seed(seed)
+    obs_dim, act_dim = env.observation_spec[keys.OBS].shape[-1], env.action_spec.shape[-1]
+    policy = make_policy(obs_dim, act_dim, hidden=(16, 16))
+    enc = make_encoder(encoder, obs_dim, act_dim, hidden=8, embed_dim=4, horizon=4)
+    dec = make_decoder(encoder, obs_dim, act_dim, hidden=8, embed_dim=4, horizon=4)
+    storage = None if directory is None else directory / "replay" / f"seed{seed}" / "storage"
+    calls = iter(range(3, 100, 2))
+
+    def select(p):  # label-free and deterministic: prefers small action weights
+        if next(calls) == stop_at:
+            raise _Interrupt
+        return sum(w.pow(2).sum() for w in p.parameters()).item()
+
+    return Member(env=env, policy=policy, model_loss=ReconstructionLoss(enc, dec), sen_loss=SENLoss(policy, enc),
+                  buffer=make_trajectory_buffer(100, scratch_dir=storage, batch_size=4, seed=seed),
+                  checkpointer=None if directory is None else Checkpointer(directory / f"seed{seed}", body="cheetah"),
+                  name=f"seed{seed}", on_first_batch=enc.fit_normalizer, select=select)
+
+
+def _weights(member):
+    return [p.detach().clone() for p in list(member.policy.parameters()) + list(member.model_loss.parameters())]
+
+
+class _Log:
+    def __init__(self):
+        self.rows = []
+
+    def log_scalar(self, key, value, step):
+        self.rows.append((key, value, step))
+
+
+@pytest.mark.parametrize("encoder", ["lstm", "gru", "mlp"])
+def test_a_population_member_trains_as_it_would_alone(encoder):
+    seeds = (0, 1, 2)
+    population, log = [_member(s, encoder=encoder) for s in seeds], _Log()
+    together = train_population(population, schedule=TrainSchedule(**SCHEDULE), logger=log, progress=False)
+    for seed, member, metrics in zip(seeds, population, together):
+        alone = _member(seed, encoder=encoder)
+        alone_metrics = train(env=alone.env, policy=alone.policy, model_loss=alone.model_loss,
+                              sen_loss=alone.sen_loss, buffer=alone.buffer, schedule=TrainSchedule(**SCHEDULE),
+                              name=alone.name, on_first_batch=alone.on_first_batch, select=alone.select,
+                              progress=False)
+        assert metrics.keys() == alone_metrics.keys() and f"seed{seed}/selected_iteration" in metrics
+        for key, value in alone_metrics.items():
+            assert metrics[key] == pytest.approx(value, rel=1e-4, abs=1e-6), key
+        for a, b in zip(_weights(member), _weights(alone)):
+            torch.testing.assert_close(a, b, rtol=1e-4, atol=1e-5)
+        assert len(member.buffer) == len(alone.buffer) == 8 * 4
+    # independent seeds: every member ends elsewhere, and each logs under its own name
+    first, second = _weights(population[0]), _weights(population[1])
+    assert not all(torch.allclose(a, b) for a, b in zip(first, second))
+    assert {key.split("/")[0] for key, _, _ in log.rows} == {"seed0", "seed1", "seed2"}
+
+
+def test_population_fleet_members_draw_exactly_what_they_draw_alone():
+    """Slots, initial states and noise come from each member's seeds; one shared batch steps the physics."""
+    kw = dict(num_systems=10, num_probe=4, horizon=3, obs_noise=0.05, anomaly_ratio=0.3)
+    fleet = PopulationFleet([make_fleet("cheetah", **kw, seed=s) for s in (5, 6)])
+    alone = [make_fleet("cheetah", **kw, seed=s) for s in (5, 6)]
+    assert fleet.batch_size == (2, 4) and fleet.action_spec.shape == (2, 4, 6)
+    actions = torch.rand(7, 2, 4, 6, generator=torch.Generator().manual_seed(0)) * 2 - 1
+    out, outs = fleet.reset(), [f.reset() for f in alone]
+    for a in actions:  # through two resets: the members' slot draws and initial states continue
+        for k in range(2):
+            assert (out[k] == outs[k]).all()
+        if out[keys.DONE].all():
+            out, outs = fleet.reset(), [f.reset() for f in alone]
+            continue
+        out = fleet.step(out.set(keys.ACTION, a))[keys.NEXT]
+        outs = [f.step(o.set(keys.ACTION, a[k]))[keys.NEXT] for k, (f, o) in enumerate(zip(alone, outs))]
+    bad = torch.zeros(2, 4, 6)
+    bad[1, 2, 0] = float("nan")
+    with pytest.raises(ValueError, match="non-finite action for systems"):
+        fleet.step(fleet.reset().set(keys.ACTION, bad))
+    with pytest.raises(RuntimeError, match="stepped by its population"):
+        fleet.members[0].step(out[0].set(keys.ACTION, torch.zeros(4, 6)))
+
+
+def test_population_fleet_refuses_members_that_cannot_share_a_batch():
+    with pytest.raises(ValueError, match="horizon"):
+        PopulationFleet([make_fleet("cheetah", num_systems=4, horizon=3), make_fleet("cheetah", num_systems=4)])
+    with pytest.raises(ValueError, match="body"):
+        PopulationFleet([make_fleet("cheetah", num_systems=4), make_fleet("walker", num_systems=4)])
+    with pytest.raises(ValueError, match="backend=reference"):
+        PopulationFleet([make_fleet("cheetah", num_systems=2), make_fleet("cheetah", num_systems=2,
+                                                                         backend="reference")])
+
+
+def test_an_interrupted_population_resumes_to_the_uninterrupted_weights(tmp_path):
+    schedule = TrainSchedule(**{**SCHEDULE, "checkpoint_every": 4})
+
+    def run(directory, stop_at=None):
+        members = [_member(s, directory, stop_at=stop_at) for s in (0, 1)]
+        population = Checkpointer(directory / "population", body="cheetah")
+        try:
+            train_population(members, schedule=schedule, checkpointer=population, progress=False)
+        except _Interrupt:
+            return None
+        return members
+
+    straight = run(tmp_path / "a")
+    assert run(tmp_path / "b", stop_at=7) is None  # dies after the checkpoint of iteration 4
+    assert Checkpointer(tmp_path / "b" / "population", body="cheetah").load()["iteration"] == 4
+    resumed = run(tmp_path / "b")
+    for a, b in zip(straight, resumed):
+        for x, y in zip(_weights(a), _weights(b)):
+            assert torch.equal(x, y)
+    # the members' own checkpoints are what training each alone writes; the population's is gone
+    assert not (tmp_path / "b" / "population" / "checkpoint.pt").exists()
+    for seed, member in zip((0, 1), resumed):
+        saved = Checkpointer(tmp_path / "b" / f"seed{seed}", body="cheetah").load()
+        assert saved["done"] and saved["iteration"] == 8 and saved["replay"]["len"] == 32
+        for value, kept in zip(saved["state_dicts"]["policy"].values(), member.policy.state_dict().values()):
+            assert torch.equal(value, kept)
+        assert set(saved["optimizers"]) == {"model", "policy"}
+        state = saved["optimizers"]["policy"]["state"][0]["exp_avg"]
+        assert state.shape == next(member.policy.parameters()).shape  # the member's own slice
+
+
+def test_stacked_modules_clip_each_member_as_torch_clips_it_alone():
+    nets = [torch.nn.Linear(3, 2) for _ in range(3)]
+    stack = StackedModules([{"net": n} for n in nets])
+    params = stack.parameters("net")
+    for p, scale in zip(params, (1.0, 5.0)):
+        p.grad = torch.randn(p.shape, generator=torch.Generator().manual_seed(1)) * scale
+    for k, net in enumerate(nets):
+        for p, stacked in zip(net.parameters(), params):
+            p.grad = stacked.grad[k].clone()
+    stack.clip_grad_norm_(params, 0.5)
+    for k, net in enumerate(nets):
+        torch.nn.utils.clip_grad_norm_(list(net.parameters()), 0.5)
+        for p, stacked in zip(net.parameters(), params):
+            torch.testing.assert_close(stacked.grad[k], p.grad)
+
+
+@pytest.mark.parametrize("encoder", ["lstm", "gru"])
+def test_recurrent_models_under_vmap_equal_torchs_own_kernel(encoder):
+    encs = [make_encoder(encoder, 5, 2, hidden=6, embed_dim=3) for _ in range(3)]
+    stack = StackedModules([{"enc": e} for e in encs])
+    td = TensorDict({keys.OBS: torch.randn(3, 4, 7, 5), keys.ACTION: torch.rand(3, 4, 7, 2)}, [3, 4, 7])
+    out = stack.call("enc", td)[keys.EMBEDDING]
+    out.pow(2).sum().backward()
+    for k, e in enumerate(encs):
+        alone = e(td[k].clone())[keys.EMBEDDING]
+        torch.testing.assert_close(out[k], alone)
+        alone.pow(2).sum().backward()
+        for p, stacked in zip(e.parameters(), stack.parameters("enc")):
+            torch.testing.assert_close(stacked.grad[k], p.grad)
+
+
+def test_members_must_agree_and_differ_where_they_should():
+    a, b = _member(0), _member(1)
+    with pytest.raises(ValueError, match="distinct names"):
+        train_population([a, _member(0)], schedule=TrainSchedule(**SCHEDULE), progress=False)
+    b.buffer = None
+    with pytest.raises(ValueError, match="buffer"):
+        train_population([a, b], schedule=TrainSchedule(**SCHEDULE), progress=False)
+    with pytest.raises(ValueError, match="differs from member 0"):
+        StackedModules([{"net": torch.nn.Linear(3, 2)}, {"net": torch.nn.Linear(3, 4)}])
