@@ -224,5 +224,12 @@ class PopulationFleet(EnvBase):
                 m._check_action(action[k])  # names the member's systems
         obs, reward, unstable = step_backend(self._sim, action.flatten(0, 1))
         B = self.num_probe
-        return torch.stack([m._after_step(obs[k * B:(k + 1) * B], reward[k * B:(k + 1) * B],
-                                          unstable[k * B:(k + 1) * B]) for k, m in enumerate(self.members)])
+        fields = [m._advance(obs[k * B:(k + 1) * B], reward[k * B:(k + 1) * B], unstable[k * B:(k + 1) * B])
+                  for k, m in enumerate(self.members)]
+        return TensorDict(_stack_fields(fields), batch_size=self.batch_size, device=self.device)
+
+
+def _stack_fields(fields: list[dict]) -> dict:
+    """The members' step fields (nested dicts of tensors) stacked on a new leading dim."""
+    return {key: (_stack_fields if isinstance(value, dict) else torch.stack)([f[key] for f in fields])
+            for key, value in fields[0].items()}

@@ -192,15 +192,16 @@ class SystemsEnv(EnvBase):
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         action = tensordict[keys.ACTION]
         self._check_action(action)
-        return self._after_step(*self._step_systems(action))
+        return self._tensordict(self._advance(*self._step_systems(action)))
 
-    def _after_step(self, obs: torch.Tensor, reward: torch.Tensor, unstable: torch.Tensor) -> TensorDictBase:
-        """The step's output once the systems moved: reward anomaly, step count, instability, noise."""
+    def _advance(self, obs: torch.Tensor, reward: torch.Tensor, unstable: torch.Tensor) -> dict:
+        """What a step returns once the systems moved (reward anomaly, step count, instability, noise),
+        as the fields of its tensordict."""
         if self.reward_anomaly is not None:
             reward = self.reward_anomaly(reward, self._slots, self._steps, self._generator)
         self._steps += 1
         self._unstable |= unstable
-        return self._output(obs.to(torch.float32), reward=reward)
+        return self._fields(obs.to(torch.float32), reward=reward)
 
     def _check_action(self, action: torch.Tensor) -> None:
         expected = self._action_shape  # not self.action_spec: a spec lookup on every step
@@ -213,27 +214,31 @@ class SystemsEnv(EnvBase):
             raise ValueError(f"{type(self).__name__}: non-finite action for systems {systems[:10]} (field 'action')")
 
     def _output(self, obs: torch.Tensor, reward: torch.Tensor | None) -> TensorDict:
+        return self._tensordict(self._fields(obs, reward))
+
+    def _tensordict(self, fields: dict) -> TensorDict:
+        # on the env's device: torchrl casts a tensordict on any other device (None included) every step
+        return TensorDict(fields, batch_size=self.batch_size, device=self.device)
+
+    def _fields(self, obs: torch.Tensor, reward: torch.Tensor | None) -> dict:
         if self.obs_noise > 0:
             obs = torch.randn(obs.shape, generator=self._generator).mul_(self.obs_noise).add_(obs)
         truncated = (self._steps >= self.horizon).unsqueeze(-1)
-        td = TensorDict(
-            {
-                keys.OBS: obs,
-                keys.STEP_COUNT: self._steps.clone().unsqueeze(-1),
-                keys.SYSTEM: {
-                    "index": self.system_ids[self._slots],
-                    "label": self.labels[self._slots],
-                    "unstable": self._unstable.clone(),
-                },
-                keys.DONE: truncated.clone(),
-                keys.TRUNCATED: truncated,
-                keys.TERMINATED: torch.zeros_like(truncated),
+        fields = {
+            keys.OBS: obs,
+            keys.STEP_COUNT: self._steps.clone().unsqueeze(-1),
+            keys.SYSTEM: {
+                "index": self.system_ids[self._slots],
+                "label": self.labels[self._slots],
+                "unstable": self._unstable.clone(),
             },
-            batch_size=self.batch_size,
-        )
+            keys.DONE: truncated.clone(),
+            keys.TRUNCATED: truncated,
+            keys.TERMINATED: torch.zeros_like(truncated),
+        }
         if reward is not None:
-            td[keys.REWARD] = torch.as_tensor(reward, dtype=torch.float32).reshape(*self.batch_size, 1)
-        return td
+            fields[keys.REWARD] = torch.as_tensor(reward, dtype=torch.float32).reshape(*self.batch_size, 1)
+        return fields
 
     @property
     def system_index(self) -> torch.Tensor:
