@@ -75,34 +75,38 @@ class _RecurrentSeq(nn.Module):
         if not is_batchedtensor(self.rnn.weight_hh_l0):
             return self.rnn(x)[0]
         # Under torch.vmap (a population's stacked weights, intersad.population) torch's fused RNN
-        # kernel has no batching rule: the same recurrence, step by step, which vmap batches.
-        gates_x = F.linear(x, self.rnn.weight_ih_l0, self.rnn.bias_ih_l0)
-        h, c, out = x.new_zeros(x.shape[0], self.rnn.hidden_size), None, []
-        for t in range(x.shape[1]):
-            h, c = self._cell(gates_x[:, t], F.linear(h, self.rnn.weight_hh_l0, self.rnn.bias_hh_l0), h, c)
-            out.append(h)
-        return torch.stack(out, 1)
+        # kernel has no batching rule: the same recurrence, step by step, in as few ops as it takes.
+        return torch.stack(list(self._unrolled(x)), 1)
 
 
 class LSTMSeq(_RecurrentSeq):
     rnn_class = nn.LSTM
 
-    @staticmethod
-    def _cell(gates_x, gates_h, h, c):  # nn.LSTM's gates i, f, g, o
-        i, f, g, o = (gates_x + gates_h).chunk(4, -1)
-        c = torch.sigmoid(i) * torch.tanh(g) if c is None else torch.sigmoid(f) * c + torch.sigmoid(i) * torch.tanh(g)
-        return torch.sigmoid(o) * torch.tanh(c), c
+    def _unrolled(self, x):  # nn.LSTM's gates i, f, g, o; from h = c = 0
+        rnn, H = self.rnn, self.rnn.hidden_size
+        gates_x = F.linear(x, rnn.weight_ih_l0, rnn.bias_ih_l0 + rnn.bias_hh_l0)
+        w_hh, h, c = rnn.weight_hh_l0.t(), None, None
+        for t in range(x.shape[1]):
+            gates = gates_x[:, t] if h is None else torch.addmm(gates_x[:, t], h, w_hh)
+            s, g = torch.sigmoid(gates), torch.tanh(gates[:, 2 * H:3 * H])
+            c = s[:, :H] * g if c is None else torch.addcmul(s[:, H:2 * H] * c, s[:, :H], g)
+            h = s[:, 3 * H:] * torch.tanh(c)
+            yield h
 
 
 class GRUSeq(_RecurrentSeq):
     rnn_class = nn.GRU
 
-    @staticmethod
-    def _cell(gates_x, gates_h, h, c):  # nn.GRU's gates r, z, n
-        (xr, xz, xn), (hr, hz, hn) = gates_x.chunk(3, -1), gates_h.chunk(3, -1)
-        r, z = torch.sigmoid(xr + hr), torch.sigmoid(xz + hz)
-        n = torch.tanh(xn + r * hn)
-        return (1 - z) * n + z * h, None
+    def _unrolled(self, x):  # nn.GRU's gates r, z, n; from h = 0
+        rnn, H = self.rnn, self.rnn.hidden_size
+        gates_x = F.linear(x, rnn.weight_ih_l0, rnn.bias_ih_l0)
+        h = x.new_zeros(x.shape[0], H)
+        for t in range(x.shape[1]):
+            gates_h = F.linear(h, rnn.weight_hh_l0, rnn.bias_hh_l0)
+            rz = torch.sigmoid(gates_x[:, t, :2 * H] + gates_h[:, :2 * H])
+            n = torch.tanh(torch.addcmul(gates_x[:, t, 2 * H:], rz[:, :H], gates_h[:, 2 * H:]))
+            h = torch.lerp(n, h, rz[:, H:])  # (1 - z) n + z h
+            yield h
 
 
 class MLPSeq(nn.Module):

@@ -13,7 +13,9 @@ are anomalous.
 from __future__ import annotations
 
 import math
+import os
 import shutil
+from contextlib import contextmanager
 from dataclasses import dataclass
 from typing import Callable
 
@@ -181,6 +183,7 @@ def train_population(
     logger=None,
     progress: bool = True,
     nthread: int | None = None,
+    update_threads: int | None = None,
 ) -> list[dict]:
     """Train K members in one loop, as one batch: ``train`` for each, at once (``intersad.population``).
 
@@ -198,6 +201,9 @@ def train_population(
             one file, written atomically); needed when the members have checkpointers. A member's
             own checkpoint is written at the end, the same file ``train`` writes.
         nthread: threads of the population's physics batch (default: the first fleet's).
+        update_threads: torch's intra-op threads during a population's network updates (default:
+            every core this process may use); the K-fold batched products gain from them, where
+            one member's small ones do not (K = 1 keeps torch's own setting).
 
     Returns: each member's last-iteration metrics.
     """
@@ -249,13 +255,18 @@ def train_population(
     frames = env.batch_size.numel() * members[0].env.horizon
     # The collector steps the very policy object SEN updates (same process, same device), so no
     # weight synchronisation is needed between iterations.
-    # device given: the collector then skips a device cast of its whole tensordict on every step
+    # device given: the collector then skips a device cast of its whole tensordict on every step; every
+    # batch is one whole probe per system, so trajectory ids are not needed (and cost a copy per step)
     collector = Collector(env, policy, frames_per_batch=frames, total_frames=frames * remaining, trust_policy=True,
-                          device=env.device)
+                          device=env.device, track_traj_ids=False)
     if start:  # building the collector ran the policy once (exploration noise and all): back to the checkpoint's RNG
         torch.set_rng_state(states[0]["torch_rng"])
 
     def update(name, optimizer, params, data):
+        with _threads((update_threads or 0) if K > 1 else None):
+            return _update(name, optimizer, params, data)
+
+    def _update(name, optimizer, params, data):
         optimizer.zero_grad(set_to_none=True)
         loss_td = nets.call(name, data)
         _loss_sum(loss_td).backward()
@@ -342,6 +353,20 @@ def train_population(
         bar.close()
         collector.shutdown()
     return metrics
+
+
+@contextmanager
+def _threads(n: int | None):
+    """torch's intra-op threads set to ``n`` inside (None: unchanged; 0: every core this process may use)."""
+    if n is None:
+        yield
+        return
+    before = torch.get_num_threads()
+    torch.set_num_threads(n or len(os.sched_getaffinity(0)))
+    try:
+        yield
+    finally:
+        torch.set_num_threads(before)
 
 
 def _check_members(members: list[Member], checkpointer) -> None:

@@ -59,6 +59,9 @@ def test_intersad_t_smoke(tmp_path):
         assert s["roc_auc_seed_min"] == min(p["roc_auc_mean"] for p in seeds), name
     assert (tmp_path / "checkpoints" / "intersad_t" / "seed3" / "checkpoint.pt").exists()
     assert (tmp_path / "checkpoints" / "intersad_t_paper_loop" / "seed3" / "checkpoint.pt").exists()
+    # the paper loop trained both seeds as one population, whose own checkpoint went once theirs were written
+    assert results["config"]["train"]["population"] is True
+    assert not list((tmp_path / "checkpoints").glob("**/population_*/checkpoint.pt"))
     assert results["config"]["body"]["name"] == "cheetah"
     assert "| InterSAD-T |" in proc.stdout  # the markdown table is printed
     assert (tmp_path / "roc.png").stat().st_size > 0
