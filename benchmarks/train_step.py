@@ -65,12 +65,12 @@ def members(cfg, k: int) -> list[Member]:
     return out
 
 
-def measure(cfg, k: int, warmup_its: int, sen_its: int, skip: int) -> dict:
+def measure(cfg, k: int, warmup_its: int, sen_its: int, skip: int, update_threads: int | None) -> dict:
     clock = IterationClock()
     schedule = TrainSchedule(iterations=warmup_its + sen_its, warmup=warmup_its, lr_model=cfg.train.lr_model,
                              lr_policy=cfg.train.lr_policy, grad_clip=cfg.train.grad_clip, checkpoint_every=0,
                              log_every=1, select_every=cfg.train.select_every)
-    train_population(members(cfg, k), schedule=schedule, logger=clock, progress=False)
+    train_population(members(cfg, k), schedule=schedule, logger=clock, progress=False, update_threads=update_threads)
     t = clock.times
 
     def per_iteration(first, last):  # seconds per loop iteration over iterations first+1 .. last
@@ -91,7 +91,9 @@ def main() -> None:
     parser.add_argument("--warmup-iterations", type=int, default=60, help="warm-up phase iterations run")
     parser.add_argument("--sen-iterations", type=int, default=210, help="SEN phase iterations run")
     parser.add_argument("--skip", type=int, default=10, help="untimed iterations at the start of each phase")
-    parser.add_argument("--rounds", type=int, default=1, help="repeat each K and keep the median")
+    parser.add_argument("--rounds", type=int, default=3, help="rounds over every K, alternating; the median is kept")
+    parser.add_argument("--update-threads", type=int, default=None,
+                        help="torch threads of a population's updates (default: torch_threads; 0: every core)")
     args = parser.parse_args()
     if min(args.warmup_iterations, args.sen_iterations) <= args.skip:
         parser.error("--warmup-iterations and --sen-iterations must exceed --skip")
@@ -99,19 +101,23 @@ def main() -> None:
         cfg = compose("config", overrides=[f"body={args.body}"])
     torch.set_num_threads(cfg.torch_threads)
     load = os.getloadavg()[0]
+    rounds = {k: [] for k in args.k}
+    for i in range(args.rounds):  # alternating, so a noisy minute on a shared machine hits every K alike
+        for k in args.k:
+            rounds[k].append(measure(cfg, k, args.warmup_iterations, args.sen_iterations, args.skip,
+                                     args.update_threads))
+            print(f"round {i + 1}: K={k} {rounds[k][-1]['full_training_s']:.0f} s", flush=True)
     results = {}
     for k in args.k:
-        rounds = [measure(cfg, k, args.warmup_iterations, args.sen_iterations, args.skip) for _ in range(args.rounds)]
-        middle = statistics.median_low(x["full_training_s"] for x in rounds)
-        r = next(x for x in rounds if x["full_training_s"] == middle)
-        results[str(k)] = r
+        middle = statistics.median_low(x["full_training_s"] for x in rounds[k])
+        r = results[str(k)] = next(x for x in rounds[k] if x["full_training_s"] == middle)
         print(f"K={k}: {r['full_training_s']:.0f} s for a full {cfg.train.iterations}-iteration training "
               f"(extrapolated; warm-up {r['warmup_iteration_ms']:.1f} ms/it, SEN {r['sen_iteration_ms']:.1f} ms/it), "
               f"{r['iterations_per_s']:.1f} member iterations/s", flush=True)
     if "1" in results:
         for k, r in results.items():
             print(f"K={k}: {r['full_training_s'] / results['1']['full_training_s']:.2f}x the wall time of K=1")
-    print(json.dumps({"body": args.body, "k": results, "load_before": load,
+    print(json.dumps({"body": args.body, "k": results, "rounds": args.rounds, "load_before": load,
                       "extrapolated": True, "cpus": len(os.sched_getaffinity(0))}))
 
 

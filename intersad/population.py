@@ -48,12 +48,7 @@ class StackedModules:
         for name, module in self.first.items():
             per = [TensorDict.from_module(m[name]) for m in members]
             paths = list(per[0].keys(include_nested=True, leaves_only=True))
-            for k, p in enumerate(per[1:], start=1):
-                shapes = [(path, tuple(per[0].get(path).shape), tuple(p.get(path, torch.empty(0)).shape))
-                          for path in paths]
-                wrong = [s for s in shapes if s[1] != s[2]] or sorted(set(p.keys(True, True)) - set(paths))
-                if wrong:
-                    raise ValueError(f"member {k}'s {name!r} differs from member 0's: {wrong[:3]}")
+            _check_same_shapes(per, paths, name)
             leaves = {}
             for path in paths:
                 first = per[0].get(path)
@@ -117,6 +112,14 @@ class StackedModules:
         state = {i: {n: (torch.stack([s["state"][i][n] for s in states]) if torch.is_tensor(v) and v.ndim else v)
                      for n, v in first["state"][i].items()} for i in first["state"]}
         optimizer.load_state_dict({"state": state, "param_groups": first["param_groups"]})
+
+
+def _check_same_shapes(per: list[TensorDict], paths: list, name: str) -> None:
+    for k, p in enumerate(per[1:], start=1):
+        wrong = [(path, tuple(per[0].get(path).shape), tuple(p.get(path, torch.empty(0)).shape)) for path in paths]
+        wrong = [w for w in wrong if w[1] != w[2]] or sorted(set(p.keys(True, True)) - set(paths))
+        if wrong:
+            raise ValueError(f"member {k}'s {name!r} differs from member 0's: {wrong[:3]}")
 
 
 class StackedPolicy(TensorDictModuleBase):

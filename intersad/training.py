@@ -138,8 +138,6 @@ def train(
 class _Solo:
     """One member's own modules, called as they are (the interface of ``StackedModules``)."""
 
-    k = 1
-
     def __init__(self, member: Member):
         self.modules = {**member.modules, "sen_loss": member.sen_loss}
 
@@ -202,8 +200,10 @@ def train_population(
             own checkpoint is written at the end, the same file ``train`` writes.
         nthread: threads of the population's physics batch (default: the first fleet's).
         update_threads: torch's intra-op threads during a population's network updates (default:
-            every core this process may use); the K-fold batched products gain from them, where
-            one member's small ones do not (K = 1 keeps torch's own setting).
+            torch's own setting; 0: every core this process may use). The K-fold batched products
+            gain from a second thread where one member's small ones do not (cheetah, K = 4, on 2
+            idle cores: 2.92x instead of 3.19x the time of K = 1), but on a busy machine a thread
+            spinning for a core slows every call: opt in where cores are free.
 
     Returns: each member's last-iteration metrics.
     """
@@ -263,7 +263,7 @@ def train_population(
         torch.set_rng_state(states[0]["torch_rng"])
 
     def update(name, optimizer, params, data):
-        with _threads((update_threads or 0) if K > 1 else None):
+        with _threads(update_threads if K > 1 else None):
             return _update(name, optimizer, params, data)
 
     def _update(name, optimizer, params, data):

@@ -40,11 +40,12 @@ ROOT = Path(__file__).resolve().parent.parent
 
 # Module -> the test files that exercise it (a mutant counts as killed only by these).
 TESTS = {
-    "intersad/systems.py": ["tests/test_fleet.py", "tests/test_bodies.py"],
+    "intersad/systems.py": ["tests/test_fleet.py", "tests/test_bodies.py", "tests/test_population.py"],
     "intersad/fleet.py": ["tests/test_fleet.py", "tests/test_bodies.py"],
     "intersad/defects.py": ["tests/test_defects.py"],
     "intersad/losses.py": ["tests/test_losses.py"],
-    "intersad/training.py": ["tests/test_training.py"],
+    "intersad/training.py": ["tests/test_training.py", "tests/test_population.py"],
+    "intersad/population.py": ["tests/test_population.py"],
     "intersad/evaluation.py": ["tests/test_evaluation.py",
                                "tests/test_reliability.py::test_systems_that_diverge_are_ranked_first_by_every_method"
                                "_and_counted",

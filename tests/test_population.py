@@ -95,12 +95,33 @@ def test_population_fleet_members_draw_exactly_what_they_draw_alone():
             continue
         out = fleet.step(out.set(keys.ACTION, a))[keys.NEXT]
         outs = [f.step(o.set(keys.ACTION, a[k]))[keys.NEXT] for k, (f, o) in enumerate(zip(alone, outs))]
+    for k in range(2):  # a member's physics is its window on the shared batch
+        assert (fleet.members[k].physics_state() == alone[k].physics_state()).all()
     bad = torch.zeros(2, 4, 6)
     bad[1, 2, 0] = float("nan")
     with pytest.raises(ValueError, match="non-finite action for systems"):
         fleet.step(fleet.reset().set(keys.ACTION, bad))
     with pytest.raises(RuntimeError, match="stepped by its population"):
         fleet.members[0].step(out[0].set(keys.ACTION, torch.zeros(4, 6)))
+
+
+def test_a_partial_reset_restarts_only_the_members_and_slots_it_names():
+    kw = dict(num_systems=6, num_probe=3, horizon=5, obs_noise=0.0, anomaly_ratio=0.0)
+    fleet = PopulationFleet([make_fleet("cheetah", **kw, seed=s) for s in (1, 2)])
+    out = fleet.reset()
+    out = fleet.step(out.set(keys.ACTION, torch.ones(2, 3, 6)))[keys.NEXT]
+    mask = torch.zeros(2, 3, 1, dtype=torch.bool)
+    mask[1, 0] = True
+    # torchrl keeps the entries not reset from the input (what a collector's carrier holds)
+    again = fleet.reset(out.clone().set("_reset", mask))
+    assert again[keys.STEP_COUNT].squeeze(-1).tolist() == [[1, 1, 1], [0, 1, 1]]  # member 1's slot 0 restarted
+    assert fleet.members[0]._steps.tolist() == [1, 1, 1] and fleet.members[1]._steps.tolist() == [0, 1, 1]
+    assert not torch.equal(again[keys.OBS][1, 0], out[keys.OBS][1, 0])
+    assert torch.equal(again[keys.OBS][1, 1:], out[keys.OBS][1, 1:]) and torch.equal(again[keys.OBS][0], out[keys.OBS][0])
+    nothing = fleet.reset(again.clone().set("_reset", torch.zeros(2, 3, 1, dtype=torch.bool)))
+    assert fleet.members[1]._steps.tolist() == [0, 1, 1] and torch.equal(nothing[keys.OBS], again[keys.OBS])
+    with pytest.raises(ValueError, match="seeded by its members"):
+        fleet.set_seed(3)
 
 
 def test_population_fleet_refuses_members_that_cannot_share_a_batch():
@@ -182,5 +203,7 @@ def test_members_must_agree_and_differ_where_they_should():
     b.buffer = None
     with pytest.raises(ValueError, match="buffer"):
         train_population([a, b], schedule=TrainSchedule(**SCHEDULE), progress=False)
+    with pytest.raises(ValueError, match="at least 2 members"):
+        StackedModules([{"net": torch.nn.Linear(3, 2)}])
     with pytest.raises(ValueError, match="differs from member 0"):
         StackedModules([{"net": torch.nn.Linear(3, 2)}, {"net": torch.nn.Linear(3, 4)}])
