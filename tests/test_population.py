@@ -117,7 +117,8 @@ def test_a_partial_reset_restarts_only_the_members_and_slots_it_names():
     assert again[keys.STEP_COUNT].squeeze(-1).tolist() == [[1, 1, 1], [0, 1, 1]]  # member 1's slot 0 restarted
     assert fleet.members[0]._steps.tolist() == [1, 1, 1] and fleet.members[1]._steps.tolist() == [0, 1, 1]
     assert not torch.equal(again[keys.OBS][1, 0], out[keys.OBS][1, 0])
-    assert torch.equal(again[keys.OBS][1, 1:], out[keys.OBS][1, 1:]) and torch.equal(again[keys.OBS][0], out[keys.OBS][0])
+    assert torch.equal(again[keys.OBS][1, 1:], out[keys.OBS][1, 1:])
+    assert torch.equal(again[keys.OBS][0], out[keys.OBS][0])
     nothing = fleet.reset(again.clone().set("_reset", torch.zeros(2, 3, 1, dtype=torch.bool)))
     assert fleet.members[1]._steps.tolist() == [0, 1, 1] and torch.equal(nothing[keys.OBS], again[keys.OBS])
     with pytest.raises(ValueError, match="seeded by its members"):
