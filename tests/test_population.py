@@ -82,22 +82,26 @@ def test_a_population_member_trains_as_it_would_alone(encoder):
 def test_population_fleet_members_draw_exactly_what_they_draw_alone():
     """Slots, initial states and noise come from each member's seeds; one shared batch steps the physics."""
     kw = dict(num_systems=10, num_probe=4, horizon=3, obs_noise=0.05, anomaly_ratio=0.3)
-    fleet = PopulationFleet([make_fleet("cheetah", **kw, seed=s) for s in (5, 6)])
-    alone = [make_fleet("cheetah", **kw, seed=s) for s in (5, 6)]
-    assert fleet.batch_size == (2, 4) and fleet.action_spec.shape == (2, 4, 6)
-    actions = torch.rand(7, 2, 4, 6, generator=torch.Generator().manual_seed(0)) * 2 - 1
+    seeds = (5, 6, 7)  # the defective systems sit elsewhere in each member's fleet
+    fleet = PopulationFleet([make_fleet("cheetah", **kw, seed=s) for s in seeds])
+    alone = [make_fleet("cheetah", **kw, seed=s) for s in seeds]
+    assert not torch.equal(alone[1].labels, alone[2].labels)
+    assert fleet.batch_size == (3, 4) and fleet.action_spec.shape == (3, 4, 6)
+    actions = torch.rand(7, 3, 4, 6, generator=torch.Generator().manual_seed(0)) * 2 - 1
     out, outs = fleet.reset(), [f.reset() for f in alone]
     for a in actions:  # through two resets: the members' slot draws and initial states continue
-        for k in range(2):
+        for k in range(3):
             assert (out[k] == outs[k]).all()
         if out[keys.DONE].all():
             out, outs = fleet.reset(), [f.reset() for f in alone]
             continue
         out = fleet.step(out.set(keys.ACTION, a))[keys.NEXT]
         outs = [f.step(o.set(keys.ACTION, a[k]))[keys.NEXT] for k, (f, o) in enumerate(zip(alone, outs))]
-    for k in range(2):  # a member's physics is its window on the shared batch
+    for k in range(3):  # a member's physics is its window on the shared batch
         assert (fleet.members[k].physics_state() == alone[k].physics_state()).all()
-    bad = torch.zeros(2, 4, 6)
+    one, solo = PopulationFleet([make_fleet("cheetah", **kw, seed=9)]), make_fleet("cheetah", **kw, seed=9)
+    assert one.batch_size == (1, 4) and (one.reset()[0] == solo.reset()).all()
+    bad = torch.zeros(3, 4, 6)
     bad[1, 2, 0] = float("nan")
     with pytest.raises(ValueError, match="non-finite action for systems"):
         fleet.step(fleet.reset().set(keys.ACTION, bad))
@@ -126,6 +130,8 @@ def test_a_partial_reset_restarts_only_the_members_and_slots_it_names():
 
 
 def test_population_fleet_refuses_members_that_cannot_share_a_batch():
+    with pytest.raises(ValueError, match="at least one member"):
+        PopulationFleet([])
     with pytest.raises(ValueError, match="horizon"):
         PopulationFleet([make_fleet("cheetah", num_systems=4, horizon=3), make_fleet("cheetah", num_systems=4)])
     with pytest.raises(ValueError, match="body"):
@@ -206,5 +212,10 @@ def test_members_must_agree_and_differ_where_they_should():
         train_population([a, b], schedule=TrainSchedule(**SCHEDULE), progress=False)
     with pytest.raises(ValueError, match="at least 2 members"):
         StackedModules([{"net": torch.nn.Linear(3, 2)}])
-    with pytest.raises(ValueError, match="differs from member 0"):
+    with pytest.raises(ValueError, match="member 1's 'net' differs from member 0's"):
         StackedModules([{"net": torch.nn.Linear(3, 2)}, {"net": torch.nn.Linear(3, 4)}])
+    with pytest.raises(ValueError, match="member 2's 'net' differs from member 0's"):
+        StackedModules([{"net": torch.nn.Linear(3, 2)}, {"net": torch.nn.Linear(3, 2)}, {"net": torch.nn.Linear(3, 4)}])
+    with pytest.raises(ValueError, match=r"member 1's 'net' differs.*\('0', 'bias'\)"):  # a parameter member 0 lacks
+        StackedModules([{"net": torch.nn.Sequential(torch.nn.Linear(3, 2, bias=False))},
+                        {"net": torch.nn.Sequential(torch.nn.Linear(3, 2))}])
