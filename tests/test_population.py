@@ -1,5 +1,7 @@
 """Population training: K seeds in one loop train as each would alone, and resume exactly."""
 
+import os
+
 import pytest
 import torch
 from tensordict import TensorDict
@@ -219,3 +221,66 @@ def test_members_must_agree_and_differ_where_they_should():
     with pytest.raises(ValueError, match=r"member 1's 'net' differs.*\('0', 'bias'\)"):  # a parameter member 0 lacks
         StackedModules([{"net": torch.nn.Sequential(torch.nn.Linear(3, 2, bias=False))},
                         {"net": torch.nn.Sequential(torch.nn.Linear(3, 2))}])
+
+
+def test_a_population_shows_one_bar_with_its_members_mean(capsys):
+    members = [_member(s) for s in (0, 1)]
+    for m in members:
+        m.name = f"paper loop/seed{m.name[-1]}"  # names with a slash, as the recipe's
+    metrics = train_population(members, schedule=TrainSchedule(iterations=3, warmup=1, checkpoint_every=0))
+    err = capsys.readouterr().err
+    assert "paper loop/seed0 x2" in err
+    mean = sum(m[f"paper loop/seed{k}/loss_reconstruction"] for k, m in enumerate(metrics)) / 2
+    assert f"loss_reconstruction={mean:.4g}" in err and "embedding_spread=" in err
+
+
+def test_update_threads_apply_to_a_populations_updates_only(monkeypatch):
+    calls, original = [], torch.set_num_threads
+    monkeypatch.setattr(torch, "set_num_threads", lambda n: (calls.append(n), original(n)))
+    before = torch.get_num_threads()
+    schedule = TrainSchedule(iterations=2, warmup=0, checkpoint_every=0)
+    train_population([_member(0)], schedule=schedule, progress=False, update_threads=2)
+    assert calls == []  # one member keeps torch's own setting
+    train_population([_member(0), _member(1)], schedule=schedule, progress=False, update_threads=2)
+    assert calls == [2, before] * 4  # two updates per iteration, each restoring the setting
+    calls.clear()
+    train_population([_member(0), _member(1)], schedule=schedule, progress=False, update_threads=0)
+    assert calls[0] == len(os.sched_getaffinity(0)) and torch.get_num_threads() == before
+    calls.clear()
+    train_population([_member(0), _member(1)], schedule=schedule, progress=False)
+    assert calls == []
+
+
+def test_a_population_needs_its_own_checkpointer_exactly_when_its_members_have_theirs(tmp_path):
+    schedule = TrainSchedule(**SCHEDULE)
+    with pytest.raises(ValueError, match="needs its own checkpointer"):
+        train_population([_member(s, tmp_path) for s in (0, 1)], schedule=schedule, progress=False)
+    with pytest.raises(ValueError, match="needs its own checkpointer"):
+        train_population([_member(s) for s in (0, 1)], schedule=schedule, progress=False,
+                         checkpointer=Checkpointer(tmp_path / "population", body="cheetah"))
+
+
+def test_a_population_killed_after_its_last_save_writes_its_members_on_the_resume(tmp_path, monkeypatch):
+    import intersad.training as training
+
+    def die(*args):
+        raise _Interrupt
+
+    schedule = TrainSchedule(**{**SCHEDULE, "checkpoint_every": 4})
+    population = Checkpointer(tmp_path / "population", body="cheetah")
+    straight = [_member(s, tmp_path / "a") for s in (0, 1)]
+    train_population(straight, schedule=schedule, progress=False,
+                     checkpointer=Checkpointer(tmp_path / "a" / "population", body="cheetah"))
+    with monkeypatch.context() as m:
+        m.setattr(training, "_write_members", die)
+        with pytest.raises(_Interrupt):
+            train_population([_member(s, tmp_path) for s in (0, 1)], schedule=schedule, progress=False,
+                             checkpointer=population)
+    assert population.load()["done"] and not (tmp_path / "seed0" / "checkpoint.pt").exists()
+    resumed = [_member(s, tmp_path) for s in (0, 1)]
+    assert train_population(resumed, schedule=schedule, progress=False, checkpointer=population) == [{}, {}]
+    assert not population.exists()
+    for seed, a, b in zip((0, 1), straight, resumed):
+        assert Checkpointer(tmp_path / f"seed{seed}", body="cheetah").load()["done"]
+        for x, y in zip(_weights(a), _weights(b)):
+            assert torch.equal(x, y)
