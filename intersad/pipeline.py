@@ -52,11 +52,12 @@ def slug(name: str) -> str:
 
 # Config keys that cannot change what a method trains, so a resume may change them: where the run
 # lives and what it prints, which methods run, and the test protocol. (`seed` and `train.seeds`
-# pick training seeds, and each seed's checkpoints live apart.) Any other difference is refused.
-RESUME_FREE = ("seed", "train.seeds", "run_dir", "progress", "torch_threads", "logger", "replay.scratch_dir",
-               "train.checkpoint_every", "train.log_every", "baselines.ddpg_checkpoint_every", "test.num_systems",
-               "test.anomaly_ratio", "test.repeats", "test.seed", "test.defects", "test.detector", "baselines.random",
-               "baselines.paper_loop", "baselines.ddpg", "baselines.ablations", "baselines.rra",
+# pick training seeds, and each seed's checkpoints live apart; `train.population` only changes float
+# rounding, and a seed started alone resumes alone.) Any other difference is refused.
+RESUME_FREE = ("seed", "train.seeds", "train.population", "run_dir", "progress", "torch_threads", "logger",
+               "replay.scratch_dir", "train.checkpoint_every", "train.log_every", "baselines.ddpg_checkpoint_every",
+               "test.num_systems", "test.anomaly_ratio", "test.repeats", "test.seed", "test.defects", "test.detector",
+               "baselines.random", "baselines.paper_loop", "baselines.ddpg", "baselines.ablations", "baselines.rra",
                "baselines.rra_rounds")
 
 
@@ -175,8 +176,8 @@ class Run:
     def train_population(self, variant: Variant, members: dict[int, dict]) -> None:
         """Train one variant for several seeds at once, ``{seed: train's keyword arguments}``, as one
         population (``training.train_population``). Its checkpoint lives beside the seeds' own, named
-        by its seeds; once every seed's own checkpoint is written it goes. A seed whose own checkpoint
-        is done is loaded, not trained again."""
+        by its seeds; once every seed's own checkpoint is written it goes. A seed with a checkpoint of
+        its own is loaded if it is done, else resumed alone (it was started alone)."""
         members = {seed: self._member(variant, seed, **kw) for seed, kw in members.items()}
 
         def population(seeds):
@@ -186,8 +187,8 @@ class Run:
 
         if not population(members).exists():  # an interrupted population resumes whole
             for seed, m in list(members.items()):
-                if m.checkpointer.exists() and m.checkpointer.load()["done"]:
-                    train_population([m], schedule=self._schedule(), progress=False)  # loads it
+                if m.checkpointer.exists():  # done: loaded; started alone (train.population=false): resumed alone
+                    train_population([m], schedule=self._schedule(), logger=self.logger, progress=self.progress)
                     del members[seed]
         if members:
             checkpointer = population(members) if len(members) > 1 else None

@@ -284,3 +284,38 @@ def test_a_population_killed_after_its_last_save_writes_its_members_on_the_resum
         assert Checkpointer(tmp_path / f"seed{seed}", body="cheetah").load()["done"]
         for x, y in zip(_weights(a), _weights(b)):
             assert torch.equal(x, y)
+
+
+def test_a_run_resumes_a_seed_started_alone_alone_and_trains_the_rest_as_a_population(tmp_path):
+    from omegaconf import OmegaConf
+
+    from intersad.pipeline import Run, Variant
+
+    cfg = OmegaConf.create({
+        "run_dir": str(tmp_path), "seed": 0, "torch_threads": 1, "progress": False,
+        "logger": {"backend": "none", "project": "x", "mode": "offline"},
+        "train": {"seeds": 3, "population": True, "iterations": 8, "warmup": 3, "lr_model": 1e-3,
+                  "lr_policy": 1e-3, "grad_clip": 0.1, "checkpoint_every": 4, "log_every": 1, "select_every": 2},
+    })
+    variant = Variant("paper")
+
+    def kw(seed, stop_at=None):
+        m = _member(seed, tmp_path, stop_at=stop_at)
+        return dict(env=m.env, policy=m.policy, model_loss=m.model_loss, sen_loss=m.sen_loss, buffer=m.buffer,
+                    on_first_batch=m.on_first_batch, select=m.select)
+
+    run = Run(cfg, kind="cheetah", exp_name="t")
+    with pytest.raises(_Interrupt):  # seed 0 started alone (train.population=false), killed after iteration 4
+        run.train(variant, seed=0, **kw(0, stop_at=7))
+    members = {s: kw(s) for s in (0, 1, 2)}
+    run.train_population(variant, members)
+    for seed in (0, 1, 2):
+        assert Checkpointer(tmp_path / "checkpoints" / "paper" / f"seed{seed}", body="cheetah").load()["done"]
+    alone = _member(0)
+    train(env=alone.env, policy=alone.policy, model_loss=alone.model_loss, sen_loss=alone.sen_loss,
+          buffer=alone.buffer, schedule=run._schedule(), name="x", on_first_batch=alone.on_first_batch,
+          select=alone.select, progress=False)
+    resumed = Member(**members[0])
+    for a, b in zip(_weights(resumed), _weights(alone)):
+        assert torch.equal(a, b)  # resumed alone from its own checkpoint: bit for bit an uninterrupted run
+    assert not list((tmp_path / "checkpoints").glob("**/population_*/checkpoint.pt"))
