@@ -22,7 +22,7 @@ from typing import Callable
 import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModuleBase
-from torchrl._utils import timeit
+from torchrl import timeit
 from torchrl.collectors import Collector
 from torchrl.data import TensorDictReplayBuffer
 from torchrl.envs import EnvBase
@@ -293,14 +293,18 @@ def train_population(
     bar = tqdm(total=schedule.iterations, initial=start, desc=label, disable=not progress, dynamic_ncols=True)
     metrics: list[dict] = [{} for _ in members]
     try:
-        for iteration, batch in enumerate(collector, start=start + 1):
+        collected = iter(collector)
+        timeit.erase()
+        for iteration in range(start + 1, schedule.iterations + 1):
+            with timeit("collect"):
+                batch = next(collected)
             batch = batch.exclude(keys.SYSTEM, (keys.NEXT, keys.SYSTEM))  # labels stay out of every loss and the buffer
             if iteration == 1:
                 for k, m in enumerate(members):
                     if m.on_first_batch is not None:
                         m.on_first_batch(member_batch(batch, k))
                 nets.pull()  # what on_first_batch set in a member's modules (its normaliser)
-            with timeit("train/model"):
+            with timeit("model"):
                 if replay:
                     for k, m in enumerate(members):
                         m.buffer.extend(member_batch(batch, k).select(*stored))
@@ -311,7 +315,7 @@ def train_population(
                 model_td = update("model_loss", model_optim, model_params, model_batch)
             sen_td, sen_active = None, sen and iteration > schedule.warmup
             if sen_active:
-                with timeit("train/sen"):
+                with timeit("sen"):
                     sen_td = update("sen_loss", policy_optim, policy_params, batch)
             elif sen:  # warm-up: no update, but the bar still shows the embedding spread
                 with torch.no_grad():
@@ -335,8 +339,12 @@ def train_population(
             shown = {key: sum(d[key] for d in short) / K for key in short[0]}  # the members' mean
             bar.set_postfix({key: f"{v:.4g}" for key, v in shown.items()}, refresh=False)
             if logger is not None and iteration % schedule.log_every == 0:
-                for member_metrics in metrics:
-                    for key, value in member_metrics.items():
+                # the loop's mean seconds per phase since the last log, as torchrl's scripts log them (a
+                # population's with its first member's metrics: they are the whole population's)
+                rows = [timeit.todict(prefix=f"{members[0].name}/time"), *metrics]
+                timeit.erase()
+                for row in rows:
+                    for key, value in row.items():
                         logger.log_scalar(key, value, step=iteration)
             last = iteration == schedule.iterations
             if last:

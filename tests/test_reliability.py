@@ -171,8 +171,15 @@ def _results(run_dir):
 
 
 def _logs(run_dir):
-    return {str(p.relative_to(run_dir / "logs")).split("/", 1)[1]: p.read_text()
+    """Every CSV log; of the loop's timings (wall clock, never the same twice) only the steps logged."""
+    def read(path):
+        text = path.read_text()
+        return [line.split(",")[0] for line in text.splitlines()] if "/time/" in str(path) else text
+
+    logs = {str(p.relative_to(run_dir / "logs")).split("/", 1)[1]: read(p)
             for p in sorted((run_dir / "logs").rglob("*.csv"))}
+    assert any("/time/" in name for name in logs)
+    return logs
 
 
 @pytest.fixture(scope="module")

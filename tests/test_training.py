@@ -173,6 +173,8 @@ def test_logs_every_log_every_and_checkpoints_every_checkpoint_every_and_at_the_
     assert saved == [3, 6, 7]
     assert sorted({step for _, step in logger.logged}) == [2, 4, 6]
     assert ("InterSAD/loss_reconstruction", 2) in logger.logged and ("InterSAD/task_reward", 6) in logger.logged
+    # the loop's phases are timed into the logs, as torchrl's scripts do (SEN only after the warm-up)
+    assert {("InterSAD/time/collect", 2), ("InterSAD/time/model", 2), ("InterSAD/time/sen", 6)} <= set(logger.logged)
     saved.clear()
     train(env=env, policy=policy, model_loss=model_loss, sen_loss=sen, progress=False,
           schedule=TrainSchedule(iterations=9, warmup=1, checkpoint_every=0),
