@@ -6,6 +6,7 @@ It must not compute results: it formats what ``intersad.evaluation.evaluate`` me
 from __future__ import annotations
 
 import json
+import textwrap
 from pathlib import Path
 
 import matplotlib
@@ -42,29 +43,50 @@ def markdown_table(methods: dict, title: str | None = None) -> str:
     return "\n".join(lines)
 
 
+def _wrapped(title: str, width: int = 58) -> str:
+    """A title broken into lines that fit a 5.5-inch figure (matplotlib clips one long line)."""
+    return "\n".join(textwrap.fill(part, width) for part in title.split("\n"))
+
+
 def plot_roc(results: dict, path: str | Path, title: str = "") -> None:
-    """ROC curves of every method on the first test repeat."""
+    """ROC curves of every method on the first test repeat (the legend gives that repeat's ROC-AUC)."""
     fig, ax = plt.subplots(figsize=(5.5, 5))
     for name, r in results.items():
         fpr, tpr, _ = roc_curve(r["labels"], r["scores"])
         ax.plot(fpr, tpr, label=f"{name} ({r['repeats'][0]['roc_auc']:.3f})")
     ax.plot([0, 1], [0, 1], color="grey", linestyle=":", linewidth=1)
-    ax.set(xlabel="false positive rate", ylabel="true positive rate", title=title or "ROC, first test repeat")
+    heading = f"{title}\nROC curves of the first test fleet" if title else "ROC curves of the first test fleet"
+    ax.set(xlabel="false positive rate", ylabel="true positive rate")
+    ax.set_title(_wrapped(heading), fontsize=9)
     ax.legend(fontsize=7, loc="lower right")
     fig.tight_layout()
     fig.savefig(path, dpi=120)
     plt.close(fig)
 
 
+def points_with_counts(xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """The distinct rows of ``xy`` and how many systems sit on each (many users can click alike)."""
+    points, counts = np.unique(np.round(np.asarray(xy, dtype=np.float64), 9), axis=0, return_counts=True)
+    return points, counts
+
+
 def plot_embedding(x: np.ndarray, labels: np.ndarray, path: str | Path, title: str) -> None:
-    """2-D PCA of per-system features (state sequences, embeddings, rewards), anomalies in red."""
+    """2-D PCA of per-system features (state sequences, embeddings, rewards), anomalies as red crosses.
+
+    Systems with identical features share one marker whose area grows with their count, so a point
+    where hundreds of normal systems sit is not hidden under one anomaly.
+    """
     x = np.asarray(x, dtype=np.float64).reshape(len(x), -1)
     xy = PCA(n_components=2).fit_transform(x) if x.shape[1] > 2 else np.pad(x, ((0, 0), (0, 2 - x.shape[1])))
     labels = np.asarray(labels, dtype=bool)
     fig, ax = plt.subplots(figsize=(5.5, 5))
-    ax.scatter(*xy[~labels].T, s=6, alpha=0.5, label="normal")
-    ax.scatter(*xy[labels].T, s=10, alpha=0.8, color="tab:red", label="anomalous")
-    ax.set(title=title, xlabel="PC 1", ylabel="PC 2")
+    for group, style in ((~labels, dict(alpha=0.5, label="normal")),
+                         (labels, dict(alpha=0.9, color="tab:red", marker="x", label="anomalous"))):
+        points, counts = points_with_counts(xy[group])
+        ax.scatter(*points.T, s=8 * np.sqrt(counts), **style)
+    repeated = points_with_counts(xy)[1].max() > 1
+    ax.set(xlabel="PC 1", ylabel="PC 2")
+    ax.set_title(_wrapped(title + ("\n(marker area: systems at that point)" if repeated else "")), fontsize=9)
     ax.legend(fontsize=8)
     fig.tight_layout()
     fig.savefig(path, dpi=120)
