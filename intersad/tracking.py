@@ -7,6 +7,7 @@ never wait on the network. ``mode="online"`` is the user's explicit choice.
 from __future__ import annotations
 
 import os
+import uuid
 from pathlib import Path
 
 from torchrl.record.loggers import CSVLogger, WandbLogger
@@ -32,18 +33,28 @@ def make_logger(backend: str, run_dir: str | Path, exp_name: str, *, project: st
             os.environ["WANDB_MODE"] = "offline"  # before wandb.init, so it never dials out
         logger = WandbLogger(
             exp_name=exp_name, offline=mode == "offline", save_dir=str(run_dir), project=project,
-            log_env_packages=False,
+            log_env_packages=False, id=_wandb_id(run_dir),
         )
     if config is not None:
         logger.log_hparams(config)
     return logger
 
 
+def _wandb_id(run_dir: Path) -> str:
+    """The run directory's wandb run id, made on its first run: a resumed run continues that wandb run."""
+    path = run_dir / "wandb_id"
+    if not path.exists():
+        run_dir.mkdir(parents=True, exist_ok=True)
+        path.write_text(uuid.uuid4().hex[:8])  # wandb's own ids are 8 characters of [a-z0-9]
+    return path.read_text().strip()
+
+
 def rewind(logger, prefix: str, step: int) -> None:
     """Forget what ``logger`` holds under ``prefix`` after ``step``: a resumed run logs those steps again.
 
     The CSV logger's files are cut back, so a resumed run's log reads as an uninterrupted one. A
-    wandb run is a new run per process (offline files are never edited), so there is nothing to cut.
+    resumed wandb run continues the same run id (offline files are never edited): wandb keeps the
+    steps it already has, which the resumed run reproduces, so there is nothing to cut.
     """
     if not isinstance(logger, CSVLogger):
         return

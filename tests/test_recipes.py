@@ -149,9 +149,12 @@ def test_wandb_logs_offline_without_network(tmp_path):
         "logger.experiment.finish()\n"
     )
     env = {k: v for k, v in os.environ.items() if not k.startswith("WANDB")}
-    proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, env=env)
-    assert proc.returncode == 0, proc.stderr[-2000:]
-    assert list((tmp_path / "wandb").glob("offline-run-*")), "no offline run directory written"
+    for _ in range(2):  # the second process is a resume of the same run directory
+        proc = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, timeout=120, env=env)
+        assert proc.returncode == 0, proc.stderr[-2000:]
+    runs = sorted((tmp_path / "wandb").glob("offline-run-*"))
+    run_id = (tmp_path / "wandb_id").read_text()
+    assert len(runs) == 2 and all(r.name.endswith(f"-{run_id}") for r in runs)  # one wandb run, continued
 
 
 def test_unknown_logger_backend_is_named():
