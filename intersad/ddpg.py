@@ -33,6 +33,7 @@ from tqdm import tqdm
 
 from intersad import keys
 from intersad.checkpoint import Checkpointer
+from intersad.tracking import rewind
 
 
 def make_critic(env: EnvBase, hidden=(400, 300)) -> ValueOperator:
@@ -96,6 +97,8 @@ def train_ddpg(
     progress: bool | Callable[[int, dict], None] = False,
     checkpointer: Checkpointer | None = None,
     checkpoint_every: int = 10,
+    logger=None,
+    name: str = "DDPG",
 ) -> TensorDictModule:
     """Train ``actor`` (OBS -> ACTION in the action bounds) by DDPG on ``env``'s reward; return it.
 
@@ -117,6 +120,9 @@ def train_ddpg(
         checkpointer: resumes from its checkpoint if there is one (exactly: networks, target networks,
             optimisers, replay contents, RNG states) and saves every ``checkpoint_every`` iterations
             and at the end; a finished checkpoint returns the trained actor at once.
+        logger, name: a torchrl logger to which every iteration's metrics go as ``{name}/{metric}``
+            (the seconds since the start as ``{name}/time/elapsed``); a resume cuts a CSV log back to
+            its checkpoint first.
 
     Returns:
         ``actor`` itself, trained; it holds no exploration noise, so probing with it is deterministic.
@@ -149,6 +155,7 @@ def train_ddpg(
     if checkpointer is not None and checkpointer.exists():
         state = checkpointer.restore(modules=modules, optimizers=optimizers, env=env, buffer=buffer)
         start, frames, updates = state["iteration"], state["extra"]["frames"], state["extra"]["updates"]
+    rewind(logger, name, start)
     if start >= iterations:
         return actor
     collector = Collector(
@@ -190,6 +197,9 @@ def train_ddpg(
         metrics.update(updates=updates, time=time.perf_counter() - t0)
         if log is not None:
             log(i, metrics)
+        if logger is not None:
+            for key, value in metrics.items():
+                logger.log_scalar(f"{name}/time/elapsed" if key == "time" else f"{name}/{key}", value, step=i + 1)
         bar.set_postfix({k: metrics[k] for k in ("return", "loss_value") if k in metrics}, refresh=False)
         bar.update()
         done = i + 1 == iterations

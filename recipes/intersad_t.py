@@ -126,7 +126,8 @@ def main(cfg: DictConfig) -> None:
             ddpg_actor = train_ddpg(train_fleet(seed), policy(), iterations=cfg.baselines.ddpg_iterations,
                                     updates_per_iteration=cfg.baselines.ddpg_updates, seed=seed,
                                     progress=run.progress, checkpointer=run.checkpointer("DDPG", seed),
-                                    checkpoint_every=cfg.baselines.ddpg_checkpoint_every)
+                                    checkpoint_every=cfg.baselines.ddpg_checkpoint_every, logger=run.logger,
+                                    name=f"DDPG/seed{seed}")
             methods.append(Method("DDPG-iForest", ddpg_actor, "iforest", "state", seed=seed))
     if cfg.baselines.random:
         methods += random_probing("RS", cfg.env.horizon, action_dim, "state")

@@ -167,3 +167,24 @@ def test_an_interrupted_ddpg_resumes_to_the_uninterrupted_actor(tmp_path, explor
     run(tmp_path / "b", 7)
     for a, b in zip(straight, run(tmp_path / "b", 8)):
         assert torch.equal(a, b)
+
+
+def test_ddpg_logs_every_iteration_under_its_name():
+    from components.policies import make_policy
+    from intersad.fleet import make_fleet
+
+    class Recorder:
+        def __init__(self):
+            self.rows = []
+
+        def log_scalar(self, key, value, step):
+            self.rows.append((key, step))
+
+    logger = Recorder()
+    env = make_fleet("cheetah", num_systems=20, anomaly_ratio=0.0, num_probe=8, horizon=5, seed=0)
+    train_ddpg(env, make_policy(17, 6, hidden=(16, 16)), iterations=3, updates_per_iteration=2, warmup_frames=40,
+               batch_size=16, seed=0, logger=logger, name="DDPG/seed0")
+    assert {step for _, step in logger.rows} == {1, 2, 3}
+    for key in ("return", "frames", "updates", "time/elapsed"):
+        assert {step for k, step in logger.rows if k == f"DDPG/seed0/{key}"} == {1, 2, 3}, key
+    assert {step for k, step in logger.rows if k == "DDPG/seed0/loss_value"} == {1, 2, 3}  # 40 frames per iteration
