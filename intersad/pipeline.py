@@ -19,7 +19,7 @@ from intersad import config, report
 from intersad.checkpoint import Checkpointer
 from intersad.config import ConfigError
 from intersad.probe_search import SearchResult, SearchSchedule, search_probe
-from intersad.tracking import make_logger
+from intersad.tracking import make_logger, metric_path
 from intersad.training import Member, TrainSchedule, train_population
 
 
@@ -158,7 +158,7 @@ class Run:
                 on_first_batch=None, select=None) -> Member:
         return Member(env=env, policy=policy, model_loss=model_loss, sen_loss=sen_loss if variant.sen else None,
                       buffer=buffer if variant.erm else None, checkpointer=self.checkpointer(variant.name, seed),
-                      name=variant.name if seed is None else f"{variant.name}/seed{seed}",
+                      name=metric_path(variant.name, None if seed is None else f"seed{seed}"),
                       on_first_batch=on_first_batch, select=select)
 
     def train(self, variant: Variant, *, env, policy, model_loss, sen_loss, buffer, seed: int | None = None,
@@ -203,7 +203,7 @@ class Run:
         result = search_probe(
             objective, horizon, action_dim, schedule=SearchSchedule(**OmegaConf.to_container(self.cfg.search)),
             seed=self.cfg.seed if seed is None else seed, checkpoint=checkpointer.directory / "search.pt",
-            logger=self.logger, name=name if seed is None else f"{name}/seed{seed}", progress=self.progress,
+            logger=self.logger, name=metric_path(name, None if seed is None else f"seed{seed}"), progress=self.progress,
         )
         checkpointer.save(iteration=len(result.history) - 1, modules={"policy": result.probe}, optimizers={}, done=True,
                           extra={"sensitivity": result.score, "history": result.history, "detector": result.detector})
@@ -238,7 +238,7 @@ class Run:
             if self.logger is not None:
                 for name, s in summaries.items():
                     for key, value in s.items():
-                        self.logger.log_scalar(f"eval{suffix}/{name}/{key}", value, step=0)
+                        self.logger.log_scalar(metric_path(f"eval{suffix}", name, key), value, step=0)
         print(f"\nresults: {self.dir / 'results.json'}")
         return payload
 

@@ -40,6 +40,12 @@ def make_logger(backend: str, run_dir: str | Path, exp_name: str, *, project: st
     return logger
 
 
+def metric_path(*parts) -> str:
+    """A metric name from its parts, ``/`` between them and nowhere inside one: a method named
+    "InterSAD-T w/o SEN" would split CSV folders and wandb panels at its slash."""
+    return "/".join(str(part).replace("/", "-") for part in parts if part is not None and part != "")
+
+
 def _wandb_id(run_dir: Path) -> str:
     """The run directory's wandb run id, made on its first run: a resumed run continues that wandb run."""
     path = run_dir / "wandb_id"

@@ -62,6 +62,11 @@ def test_intersad_t_smoke(tmp_path):
     # the paper loop trained both seeds as one population, whose own checkpoint went once theirs were written
     assert results["config"]["train"]["population"] is True
     assert not list((tmp_path / "checkpoints").glob("**/population_*/checkpoint.pt"))
+    # metric names are path-safe: "w/o" does not split a method's CSV folder (or its wandb panel)
+    scalars = next((tmp_path / "logs").glob("*/scalars"))
+    assert (scalars / "InterSAD-T w-o SEN" / "seed3" / "loss_reconstruction.csv").exists()
+    assert (scalars / "DDPG" / "seed0" / "return.csv").exists() and not (scalars / "InterSAD-T w").exists()
+    assert (scalars / "eval" / "InterSAD-T w-o ERM" / "roc_auc_mean.csv").exists()
     assert results["config"]["body"]["name"] == "cheetah"
     assert "| InterSAD-T |" in proc.stdout  # the markdown table is printed
     assert (tmp_path / "roc.png").stat().st_size > 0
