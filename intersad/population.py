@@ -225,10 +225,8 @@ class PopulationFleet(EnvBase):
         if not torch.isfinite(action).all():
             for k, m in enumerate(self.members):
                 m._check_action(action[k])  # names the member's systems
-        obs, reward, unstable = step_backend(self._sim, action.flatten(0, 1))
-        B = self.num_probe
-        fields = [m._advance(obs[k * B:(k + 1) * B], reward[k * B:(k + 1) * B], unstable[k * B:(k + 1) * B])
-                  for k, m in enumerate(self.members)]
+        per_member = (x.split(self.num_probe) for x in step_backend(self._sim, action.flatten(0, 1)))
+        fields = [m._advance(*step) for m, step in zip(self.members, zip(*per_member))]
         return TensorDict(_stack_fields(fields), batch_size=self.batch_size, device=self.device)
 
 

@@ -264,14 +264,11 @@ def train_population(
 
     def update(name, optimizer, params, data):
         with _threads(update_threads if K > 1 else None):
-            return _update(name, optimizer, params, data)
-
-    def _update(name, optimizer, params, data):
-        optimizer.zero_grad(set_to_none=True)
-        loss_td = nets.call(name, data)
-        _loss_sum(loss_td).backward()
-        nets.clip_grad_norm_(params, schedule.grad_clip)
-        optimizer.step()
+            optimizer.zero_grad(set_to_none=True)
+            loss_td = nets.call(name, data)
+            _loss_sum(loss_td).backward()
+            nets.clip_grad_norm_(params, schedule.grad_clip)
+            optimizer.step()
         return loss_td.detach()
 
     def save(iteration, last):

@@ -134,15 +134,16 @@ def main(cfg: DictConfig) -> None:
 
     # The paper's loop and its ablations: SEN moves a policy, reconstruction trains the encoder-decoder.
     # With train.population a variant's seeds train together, one batch (intersad/population.py).
+    # Policy selection probes every training system at once (normal systems only, no labels); it
+    # re-seeds its fleet on every call, so one fleet per seed serves every variant.
     paper = variants("InterSAD-T", cfg.baselines.ablations, full_name="InterSAD-T (paper loop)")
-    for variant in paper if cfg.baselines.paper_loop else []:
+    select_fleets = {seed: train_fleet(seed, num_probe=None) for seed in run.seeds} if cfg.baselines.paper_loop else {}
+    for variant in paper if select_fleets else []:
         members = {}
-        for seed in run.seeds:
+        for seed, select_fleet in select_fleets.items():
             torch.manual_seed(seed)  # the same networks whether the seed trains alone or in a population
             pi, enc = policy(), encoder()
             dec = make_decoder("lstm", obs_dim, action_dim, hidden=cfg.model.hidden, embed_dim=cfg.model.embed_dim)
-            # policy selection probes every training system at once (normal systems only, no labels)
-            select_fleet = train_fleet(seed, num_probe=None)
             members[seed] = dict(
                 env=train_fleet(seed),
                 policy=pi,
