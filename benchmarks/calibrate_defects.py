@@ -34,12 +34,12 @@ from sklearn.metrics import roc_auc_score
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from components.defects import DEFAULT_DEFECT, DEFECTS, UNSEEN_DEFECTS  # noqa: E402
-from components.policies import SharedRandomSequence  # noqa: E402
+from components import registry  # noqa: E402
+from components.registry import DEFAULT_DEFECT, DEFECTS, UNSEEN_DEFECTS  # noqa: E402
 from intersad import keys  # noqa: E402
-from intersad.defects import Defect, defect_from_config  # noqa: E402
 from intersad.evaluation import Method, probe, score  # noqa: E402
-from intersad.fleet import make_fleet  # noqa: E402
+from intersad.probes import SharedRandomSequence  # noqa: E402
+from intersad.spec_edits import Defect, defect_from_config  # noqa: E402
 
 # Observation noise of each body's preset (recipes/config/intersad_t/body/*.yaml, Table I).
 OBS_NOISE = {"cheetah": 0.02, "walker": 0.05, "hopper": 0.05, "quadruped": 0.04, "ant": 0.04}
@@ -51,13 +51,13 @@ def aucs(body: str, defect: Defect, sequences: int, systems: int, anomaly_ratio:
     noise = OBS_NOISE[body] if obs_noise is None else obs_noise
     out = []
     for k in range(sequences):
-        fleet = make_fleet(body, num_systems=systems, anomaly_ratio=anomaly_ratio, defect=defect, horizon=horizon,
-                           obs_noise=noise, seed=seed + k)
+        fleet = registry.make_fleet(body, num_systems=systems, anomaly_ratio=anomaly_ratio, defect=defect,
+                                    horizon=horizon, obs_noise=noise, seed=seed + k)
         policy = SharedRandomSequence(horizon, fleet.action_spec.shape[-1], seed=k)
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # an unstable system is scored from its frozen state
             td = probe(fleet, policy)
-        _, scores = score(td, Method(f"RS-{detector}", policy, detector, "state"), seed + k)
+        _, scores = score(td, Method(f"RS-{detector}", policy, registry.build("detector", detector), "state"), seed + k)
         out.append(float(roc_auc_score(td[keys.LABEL][:, 0].numpy(), scores)))
     return out
 

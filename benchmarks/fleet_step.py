@@ -19,8 +19,9 @@ import time
 import mujoco
 import torch
 
+from components import registry
 from intersad import keys
-from intersad.fleet import compile_system, make_fleet
+from intersad.fleet import compile_system
 
 
 def fleet_rate(fleet, actions: torch.Tensor) -> float:
@@ -70,16 +71,16 @@ def main() -> None:
 
     compile_system.cache_clear()
     start = time.perf_counter()
-    make_fleet(args.body, num_systems=1000, seed=args.seed, nthread=args.nthread)
+    registry.make_fleet(args.body, num_systems=1000, seed=args.seed, nthread=args.nthread)
     build_1000_s = time.perf_counter() - start
 
     common = dict(num_systems=args.systems, seed=args.seed, control_timestep=args.control_timestep)
-    fast = make_fleet(args.body, nthread=args.nthread, **common)
+    fast = registry.make_fleet(args.body, nthread=args.nthread, **common)
     g = torch.Generator().manual_seed(args.seed)
     low, high = fast.action_spec.space.low, fast.action_spec.space.high
     actions = low + (high - low) * torch.rand(args.steps, *low.shape, generator=g)
 
-    reference = make_fleet(args.body, backend="reference", **common)
+    reference = registry.make_fleet(args.body, backend="reference", **common)
     # Rounds alternate the three paths, so a load change on this shared machine hits them alike;
     # each figure is the median over rounds.
     rounds = {"fast": [], "reference": [], "raw": []}

@@ -22,10 +22,9 @@ from pathlib import Path
 import torch
 from hydra import compose, initialize_config_dir
 
-from components.encoders import make_decoder, make_encoder
-from components.policies import make_policy
+from components import registry
+from components.registry import build
 from intersad.evaluation import response_spread
-from intersad.fleet import make_fleet
 from intersad.keys import OBS
 from intersad.losses import ReconstructionLoss, SENLoss
 from intersad.replay import make_trajectory_buffer
@@ -48,15 +47,15 @@ def members(cfg, k: int) -> list[Member]:
     """The recipe's paper-loop members for seeds 0 .. k-1 (buffers in RAM)."""
     out = []
     for seed in range(k):
-        env_kw = dict(cfg.env, num_systems=cfg.train.num_systems, anomaly_ratio=0.0, seed=seed)
-        env = make_fleet(**env_kw, num_probe=cfg.train.batch_size)
-        select_fleet = make_fleet(**env_kw)
+        env_kw = dict(num_systems=cfg.train.num_systems, anomaly_ratio=0.0, seed=seed)
+        env = registry.make_fleet(cfg.env, **env_kw, num_probe=cfg.train.batch_size)
+        select_fleet = registry.make_fleet(cfg.env, **env_kw)
         obs_dim, action_dim = env.observation_spec[OBS].shape[-1], env.action_spec.shape[-1]
         torch.manual_seed(seed)
-        pi = make_policy(obs_dim, action_dim, hidden=tuple(cfg.policy.hidden))
-        size = dict(hidden=cfg.model.hidden, embed_dim=cfg.model.embed_dim)
-        enc = make_encoder(cfg.model.encoder, obs_dim, action_dim, horizon=cfg.env.horizon, **size)
-        dec = make_decoder("lstm", obs_dim, action_dim, **size)
+        pi = build("policy", cfg.policy, obs_dim=obs_dim, action_dim=action_dim)
+        size = dict(obs_dim=obs_dim, action_dim=action_dim, hidden=cfg.model.hidden, embed_dim=cfg.model.embed_dim,
+                    horizon=cfg.env.horizon)
+        enc, dec = build("encoder", cfg.model.encoder, **size), build("decoder", cfg.model.decoder, **size)
         out.append(Member(
             env=env, policy=pi, model_loss=ReconstructionLoss(enc, dec), sen_loss=SENLoss(pi, enc, form=cfg.sen.form),
             buffer=make_trajectory_buffer(cfg.replay.capacity, batch_size=cfg.train.batch_size, seed=seed),

@@ -4,7 +4,7 @@
     python benchmarks/unseen_defects.py --root /tmp/unseen --defects weak_back_actuators_cheetah \
         damped_knees_walker -- preset=smoke                                          # overrides after --
 
-For each body of ``components.defects.UNSEEN_DEFECTS`` this runs, in turn,
+For each body of ``components.registry.UNSEEN_DEFECTS`` this runs, in turn,
 
     python recipes/intersad_t.py body=<body> 'test.defects=[<its defects>]' baselines.ddpg=false \
         baselines.paper_loop=false run_dir=<root>/<body> [overrides]
@@ -30,7 +30,7 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from components.defects import UNSEEN_DEFECTS  # noqa: E402
+from components.registry import UNSEEN_DEFECTS  # noqa: E402
 
 RS_ROWS = ("RS-iForest", "RS-LOF", "RS-OCSVM")
 ROWS = ("InterSAD-T", "RS-selected")

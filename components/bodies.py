@@ -1,4 +1,4 @@
-"""The dm_control bodies InterSAD probes: cheetah, walker, hopper, quadruped and ant.
+"""The bodies InterSAD probes: dm_control's cheetah, walker, hopper, quadruped and ant, and any MJCF file.
 
 The first four are the suite's own MJCF (visual-only assets stripped, a few frame sensors added so
 that ``sensordata`` carries what the task reads) with the observation and reward of cheetah-run,
@@ -35,7 +35,7 @@ from dm_control.suite import base, cheetah, hopper, quadruped, walker
 from dm_control.suite.utils import randomizers
 from dm_control.utils.rewards import tolerance
 
-from intersad.bodies import Body, Readout, add_sensor, load_spec
+from intersad.body_contract import Body, Readout, add_sensor, load_spec, strip_visual_assets
 
 INF = float("inf")
 
@@ -285,4 +285,53 @@ ANT = Body(
 )
 
 
-BODIES: dict[str, Body] = {b.name: b for b in (CHEETAH, WALKER, HOPPER, QUADRUPED, ANT)}
+# ---------------------------------------------------------------------------- any MJCF file
+def _file_spec(path: str) -> mujoco.MjSpec:
+    spec = mujoco.MjSpec.from_file(path)  # meshes and includes are read relative to the file
+    strip_visual_assets(spec)
+    return spec
+
+
+def _joint_state_observation(sensors: tuple[str, ...], r: Readout) -> np.ndarray:
+    return np.concatenate([r.qpos, r.qvel, *([r.sensors(sensors)] if sensors else [])], axis=1)
+
+
+def _sensor_reward(sensor: str | None, r: Readout) -> np.ndarray:
+    if sensor is None:
+        return np.zeros(r.state.shape[0])
+    return r.sensor(sensor)[:, 0]
+
+
+@functools.lru_cache(maxsize=None)  # one Body per file and settings, so identical systems share one compiled model
+def mjcf_body(path: str, *, sensors: tuple[str, ...] = (), reward_sensor: str | None = None, frame_skip: int = 1,
+              name: str | None = None) -> Body:
+    """A body from any MJCF file MuJoCo compiles, with a generic observation and reward.
+
+    Observation: every joint position and velocity (``qpos``, ``qvel``), then the readings of the
+    named ``sensors``. Reward: the first reading of ``reward_sensor`` (0 without one; InterSAD-T does
+    not read rewards). Every actuator needs a ``ctrlrange`` (the action bounds). The "paper" reset
+    perturbs every hinge and slide joint not attached to the world; there is no dm_control task, so
+    the reference backend and ``reset="dm_control"`` are unavailable.
+    """
+    path = os.path.abspath(os.fspath(path))
+    if not os.path.isfile(path):
+        raise FileNotFoundError(f"body {path!r}: no such MJCF file")
+    try:
+        model = _file_spec(path).compile()
+    except (ValueError, mujoco.FatalError) as e:
+        raise ValueError(f"body {path!r}: MuJoCo cannot compile it: {e}") from None
+    sensors = tuple(sensors)
+    known = {mujoco.mj_id2name(model, mujoco.mjtObj.mjOBJ_SENSOR, i) for i in range(model.nsensor)}
+    unknown = [s for s in (*sensors, *([reward_sensor] if reward_sensor else [])) if s not in known]
+    if unknown:
+        raise ValueError(f"body {path!r}: no sensor named {unknown}; the file has {sorted(n for n in known if n)}")
+    sensor_dim = sum(int(model.sensor_dim[mujoco.mj_name2id(model, mujoco.mjtObj.mjOBJ_SENSOR, s)]) for s in sensors)
+    return Body(
+        name=name or os.path.splitext(os.path.basename(path))[0],
+        spec=functools.partial(_file_spec, path),
+        observation=functools.partial(_joint_state_observation, sensors),
+        reward=functools.partial(_sensor_reward, reward_sensor),
+        obs_dim=model.nq + model.nv + sensor_dim,
+        action_dim=model.nu,
+        frame_skip=frame_skip,
+    )

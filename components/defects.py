@@ -9,14 +9,14 @@
 - thick_ant: the paper's Ant defect on dm_control's Ant: the 12 leg capsules (aux, leg and ankle
   of each leg) radius .08 -> .088.
 
-UNSEEN_DEFECTS (below): defects that are not radius changes, for measuring generalisation only.
+UNSEEN (below): defects that are not radius changes, for measuring generalisation only.
 
 Mass follows the fleet's ``mass`` setting (density-consistent by default: thicker is heavier).
 """
 
 from __future__ import annotations
 
-from intersad.defects import Defect, actuator_gear, geom_density, geom_radius, joint_damping, joint_stiffness
+from intersad.spec_edits import Defect, actuator_gear, geom_density, geom_radius, joint_damping, joint_stiffness
 
 _LEGS = [f"{part}_{leg}" for leg in ("front_left", "front_right", "back_right", "back_left")
          for part in ("thigh", "shin", "foot")]
@@ -35,15 +35,7 @@ _ANT_LEGS = [f"{leg}_{part}_geom" for leg in ("front_left", "front_right", "back
              for part in ("aux", "leg", "ankle")]
 THICK_ANT = Defect(geom_radius(_ANT_LEGS, value=0.088), name="thick_ant")
 
-DEFECTS: dict[str, Defect] = {d.name: d for d in
-                               (THICK_CHEETAH, THICK_WALKER, THICK_HOPPER, THICK_QUADRUPED, THICK_ANT)}
-DEFAULT_DEFECT: dict[str, str] = {
-    "cheetah": "thick_cheetah",
-    "walker": "thick_walker",
-    "hopper": "thick_hopper",
-    "quadruped": "thick_quadruped",
-    "ant": "thick_ant",
-}
+THICK = (THICK_CHEETAH, THICK_WALKER, THICK_HOPPER, THICK_QUADRUPED, THICK_ANT)  # each body's default defect
 
 # ---------------------------------------------------------------------------- unseen-defect set
 # Defects that are not radius changes (actuator wear, damped or stiff joints, heavier parts), for
@@ -51,7 +43,7 @@ DEFAULT_DEFECT: dict[str, str] = {
 # then measured on these. Each is calibrated so that one shared uniform random sequence (RS-iForest,
 # 1000 systems, 10% defective, the body's preset noise) has a median ROC-AUC of .6-.8 over 20
 # sequences: `python benchmarks/calibrate_defects.py` (README "Unseen-defect set").
-_UNSEEN = [
+UNSEEN = [  # (body, defect)
     ("cheetah", Defect(actuator_gear(["bthigh", "bshin", "bfoot"], scale=0.87), name="weak_back_actuators_cheetah")),
     ("cheetah", Defect(joint_damping(["fthigh", "fshin", "ffoot"], scale=1.7), name="damped_front_joints_cheetah")),
     ("cheetah", Defect(geom_density(["torso", "head"], scale=1.5), name="heavy_torso_cheetah")),
@@ -66,5 +58,3 @@ _UNSEEN = [
     ("ant", Defect(joint_damping(["back_right_hip", "back_right_ankle", "back_left_hip", "back_left_ankle"], scale=1.7),
                    name="damped_back_legs_ant")),
 ]
-UNSEEN_DEFECTS: dict[str, tuple[str, Defect]] = {d.name: (body, d) for body, d in _UNSEEN}
-DEFECTS.update({name: d for name, (_, d) in UNSEEN_DEFECTS.items()})  # env.defect=<name>, with its body

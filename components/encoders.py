@@ -7,10 +7,11 @@ A decoder maps the embedding back to a target sequence: the (s, a) trajectory fo
 (``keys.RECONSTRUCTION [B, T, obs_dim + action_dim]``) or the reward for InterSAD-R
 (``keys.REWARD_PRED [B, T, 1]``, the shape of ``("next", keys.REWARD)``).
 
-Encoders and decoders are built from one registry of sequence models, ``ENCODERS``
-(``[..., T, in] -> [..., T, out]``); a recipe swaps the architecture with one argument of
-``make_encoder`` / ``make_decoder``, and a user registers a new one by adding a class with the
-same constructor to ``ENCODERS``.
+Encoders and decoders are built from sequence models (``[..., T, in] -> [..., T, out]``, constructor
+``(in_dim, out_dim, hidden, horizon=None, **kw)``): ``LSTMSeq``, ``GRUSeq``, ``MLPSeq``,
+``TransformerSeq``. ``make_encoder`` / ``make_decoder`` take the class; a config names it
+(``model.encoder: gru``, short names in ``components/registry.py``) or gives a class of the user's
+own by ``_target_``.
 
 The encoder owns an optional fixed affine normaliser of the observations (velocities dwarf
 positions): identity until ``Encoder.fit_normalizer(td)`` fits loc/scale once from a batch; the
@@ -160,21 +161,11 @@ class TransformerSeq(nn.Module):
         return _apply_on_sequences(run, x)
 
 
-#: Sequence models ``cls(in_dim, out_dim, hidden, horizon=None, **kw)``, for encoders and decoders.
-ENCODERS: dict[str, type[nn.Module]] = {
-    "lstm": LSTMSeq,
-    "gru": GRUSeq,
-    "mlp": MLPSeq,
-    "transformer": TransformerSeq,
-}
-
-
-def _sequence_model(name: str, in_dim: int, out_dim: int, hidden: int, horizon: int | None, **kw) -> nn.Module:
-    try:
-        cls = ENCODERS[name]
-    except KeyError:
-        raise KeyError(f"unknown sequence model {name!r}; registered: {sorted(ENCODERS)}") from None
-    return cls(in_dim, out_dim, hidden, horizon=horizon, **kw)
+def _sequence_model(model: type, in_dim: int, out_dim: int, hidden: int, horizon: int | None, **kw) -> nn.Module:
+    if not (isinstance(model, type) and issubclass(model, nn.Module)):
+        raise TypeError(f"sequence model {model!r}: expected an nn.Module class such as LSTMSeq "
+                        f"(short names: components/registry.py ENCODERS)")
+    return model(in_dim, out_dim, hidden, horizon=horizon, **kw)
 
 
 def _sizes(body: str | None, hidden: int | None, embed_dim: int | None) -> tuple[int, int]:
@@ -234,7 +225,7 @@ class Encoder(TensorDictModule):
 
 
 def make_encoder(
-    name: str,
+    model: type,
     obs_dim: int,
     action_dim: int,
     *,
@@ -247,18 +238,18 @@ def make_encoder(
     out_key=keys.EMBEDDING,
     **kw,
 ) -> Encoder:
-    """Encoder ``name`` from ``ENCODERS``; sizes (H, d) from ``body`` unless given (default cheetah's).
+    """An encoder over the sequence model class ``model``; sizes (H, d) from ``body`` unless given (default cheetah's).
 
-    ``horizon`` (T) is required by "mlp" and "transformer"; extra ``kw`` go to the sequence model
+    ``horizon`` (T) is required by ``MLPSeq`` and ``TransformerSeq``; extra ``kw`` go to the sequence model
     (e.g. ``init_scale=1e-3`` for the authors' LSTM init, ``depth`` for "mlp").
     """
     H, d = _sizes(body, hidden, embed_dim)
-    seq = _sequence_model(name, obs_dim + action_dim, d, H, horizon, **kw)
+    seq = _sequence_model(model, obs_dim + action_dim, d, H, horizon, **kw)
     return Encoder(_TrajectoryEncoder(obs_dim, seq), in_keys=[obs_key, action_key], out_keys=[out_key])
 
 
 def make_decoder(
-    name: str,
+    model: type,
     obs_dim: int,
     action_dim: int,
     *,
@@ -271,7 +262,7 @@ def make_decoder(
     out_key=None,
     **kw,
 ) -> TensorDictModule:
-    """Decoder ``name`` from ``ENCODERS``, reading the embedding ``[B, T, d]``.
+    """A decoder over the sequence model class ``model``, reading the embedding ``[B, T, d]``.
 
     ``target="trajectory"``: reconstructs cat(observation, action) into ``keys.RECONSTRUCTION
     [B, T, obs_dim + action_dim]``, hidden H from ``body`` like the encoder.
@@ -286,5 +277,5 @@ def make_decoder(
         H = REWARD_HIDDEN if hidden is None else hidden
     else:
         raise ValueError(f"target must be 'trajectory' or 'reward', got {target!r}")
-    seq = _sequence_model(name, d, out_dim, H, horizon, **kw)
+    seq = _sequence_model(model, d, out_dim, H, horizon, **kw)
     return TensorDictModule(seq, in_keys=[in_key], out_keys=[default_key if out_key is None else out_key])

@@ -167,9 +167,10 @@ def text(v):
         return "must be a non-empty string"
 
 
-def recipe_rules(*, detectors, encoders, features) -> dict[str, Rule]:
-    """The rules of the keys both recipes share (run, train, policy, model, replay, test, logger);
-    ``detectors``, ``encoders`` and ``features`` are the names the recipe accepts."""
+def recipe_rules(*, features) -> dict[str, Rule]:
+    """The rules of the plain keys both recipes share (run, train, model sizes, replay, test, logger);
+    ``features`` are the names the recipe accepts. The parts (policy, encoder, detector...) are
+    checked by their registry's rules."""
     from intersad.tracking import BACKENDS, WANDB_MODES
 
     positive = number(min=0, open_min=True)
@@ -179,11 +180,10 @@ def recipe_rules(*, detectors, encoders, features) -> dict[str, Rule]:
         "train.iterations": integer(min=1), "train.warmup": integer(min=0), "train.lr_model": positive,
         "train.lr_policy": positive, "train.grad_clip": positive, "train.checkpoint_every": integer(min=0),
         "train.select_every": integer(min=0), "train.log_every": integer(min=1),
-        "policy.hidden": int_list(min_len=1, min=1),
-        "model.encoder": choice(*encoders), "model.hidden": integer(min=1), "model.embed_dim": integer(min=1),
+        "model.hidden": integer(min=1), "model.embed_dim": integer(min=1),
         "replay.capacity": integer(min=1), "replay.scratch_dir": optional(text),
         "test.num_systems": integer(min=2), "test.anomaly_ratio": number(min=0, max=1, open_min=True, open_max=True),
-        "test.repeats": integer(min=1), "test.seed": integer(min=0), "test.detector": choice(*detectors),
+        "test.repeats": integer(min=1), "test.seed": integer(min=0),
         "test.feature": choice(*features),
         "logger.backend": choice(*BACKENDS), "logger.mode": choice(*WANDB_MODES), "logger.project": text,
     }
@@ -205,3 +205,24 @@ def batch_fits_fleet(cfg: DictConfig) -> str | None:
     if cfg.train.batch_size > cfg.train.num_systems:
         return (f"train.batch_size={cfg.train.batch_size}: must be <= train.num_systems={cfg.train.num_systems} "
                 f"(a batch probes that many distinct systems)")
+
+
+def body_files(main: Callable) -> Callable:
+    """Put over ``@hydra.main``: ``body=path/to/robot.xml`` on the command line becomes
+    ``body=mjcf env.body=/abs/path/to/robot.xml body.name=robot`` (Hydra's ``body`` group holds
+    presets; a file of the user's is not one of them; absolute, so a checkpoint finds it again)."""
+
+    @functools.wraps(main)
+    def wrapped(*args, **kwargs):
+        argv = []
+        for arg in sys.argv[1:]:
+            key, sep, value = arg.partition("=")
+            if key == "body" and sep and value.endswith(".xml"):
+                name = os.path.splitext(os.path.basename(value))[0]
+                argv += ["body=mjcf", f"env.body={os.path.abspath(value)}", f"body.name={name}"]
+            else:
+                argv.append(arg)
+        sys.argv[1:] = argv
+        return main(*args, **kwargs)
+
+    return wrapped

@@ -11,7 +11,7 @@ It must not train anything: trained policies and encoders come in, numbers go ou
 from __future__ import annotations
 
 import warnings
-from dataclasses import dataclass, field
+from dataclasses import dataclass
 from typing import Callable
 
 import numpy as np
@@ -20,11 +20,11 @@ from tensordict import TensorDictBase
 from torchrl.envs.utils import ExplorationType, set_exploration_type
 from tqdm import tqdm
 
-from components.detectors import make_detector
-from components.policies import PerSystemRandom, SharedRandomSequence
 from intersad import keys
+from intersad.detectors import seeded
 from intersad.features import features
 from intersad.metrics import detection_metrics, summarize
+from intersad.probes import PerSystemRandom, SharedRandomSequence
 
 
 @dataclass
@@ -35,7 +35,8 @@ class Method:
         name: the row's name (``"InterSAD-T"``, ``"RS-iForest"``...).
         probe: a policy module, or a callable ``repeat -> policy`` for probes that change per
             repeat (a new random sequence each time).
-        detector: a detector name from ``components.detectors.DETECTORS`` or a configured instance.
+        detector: an unfitted detector (``intersad/detectors.py``); each repeat fits a copy seeded
+            with the repeat's seed.
         feature: ``"state"``, ``"trajectory"``, ``"embedding"`` or ``"reward"``.
         encoder: the encoder for ``feature="embedding"``.
         scorer: instead of probe + detector, a callable ``(fleet, seed) -> scores [N]`` for methods
@@ -47,10 +48,9 @@ class Method:
 
     name: str
     probe: object
-    detector: object = "iforest"
+    detector: object = None
     feature: str = "state"
     encoder: object = None
-    detector_kwargs: dict = field(default_factory=dict)
     scorer: Callable | None = None
     supplementary: bool = False
     seed: int | None = None
@@ -59,6 +59,10 @@ class Method:
     def key(self) -> str:
         """The name of this (method, seed) pair in ``evaluate``'s per-seed results."""
         return self.name if self.seed is None else f"{self.name} [seed {self.seed}]"
+
+    def __post_init__(self):
+        if self.detector is None and self.scorer is None:
+            raise ValueError(f"method {self.name!r}: give a detector (or a scorer that scores systems itself)")
 
     def policy(self, repeat: int):
         if isinstance(self.probe, torch.nn.Module):
@@ -120,9 +124,7 @@ def unstable_first(scores: np.ndarray, unstable: np.ndarray) -> np.ndarray:
 def score(td: TensorDictBase, method: Method, seed: int) -> tuple[np.ndarray, np.ndarray]:
     """The method's feature matrix ``[N, F]`` and its anomaly scores ``[N]`` (higher = more abnormal;
     systems that went unstable while probed rank above all others, see ``unstable_first``)."""
-    detector = method.detector
-    if isinstance(detector, str):
-        detector = make_detector(detector, random_state=seed, **method.detector_kwargs)
+    detector = seeded(method.detector, seed)
     x = features(td, kind=method.feature, encoder=method.encoder)
     return x, unstable_first(detector.fit(x).decision_scores_, unstable_systems(td))
 
@@ -200,14 +202,14 @@ def _pool_seeds(results: dict, methods: list[Method]) -> dict:
     return pooled
 
 
-def random_probing(prefix: str, horizon: int, action_dim: int, feature: str) -> list[Method]:
-    """The random-probing baselines ``{prefix}-iForest/-LOF/-OCSVM``.
+def random_probing(prefix: str, horizon: int, action_dim: int, feature: str, detectors: dict) -> list[Method]:
+    """The random-probing baselines ``{prefix}-{label}``, one per ``label: detector`` of ``detectors``.
 
     Main rows: the paper's protocol, one uniform random sequence per repeat shared open loop by all
     systems. Supplementary rows ``(per-system)``: independent random actions for every system.
     """
     methods = []
-    for detector, label in (("iforest", "iForest"), ("lof", "LOF"), ("ocsvm", "OCSVM")):
+    for label, detector in detectors.items():
         methods.append(Method(f"{prefix}-{label}", lambda r: SharedRandomSequence(horizon, action_dim, seed=r),
                               detector, feature))
         methods.append(Method(f"{prefix}-{label} (per-system)", lambda r: PerSystemRandom(action_dim, seed=r),

@@ -30,7 +30,7 @@ from tensordict import TensorDict
 
 from intersad import keys
 from intersad.anomalies import choose_anomalous
-from intersad.bodies import (
+from intersad.body_contract import (
     FULLPHYSICS,
     MASS_MODES,
     RESETS,
@@ -41,7 +41,7 @@ from intersad.bodies import (
     paper_joint_qpos,
     paper_states,
 )
-from intersad.defects import Defect, DefectError, as_defect, defect_from_config
+from intersad.spec_edits import Defect, DefectError, as_defect
 from intersad.systems import SystemsEnv
 
 BACKENDS = ("fast", "reference")
@@ -68,7 +68,8 @@ def build_system(body: Body, defect: Defect | None, mass: str, reference: dict[s
                  perturb=None) -> mujoco.MjModel:
     """Compile ``body`` with ``defect`` (``mass`` unless the defect sets its own) and check that its size
     signature equals ``reference``; a failure is a ``DefectError`` naming the defect, the body and ``where``."""
-    name = defect.name if defect else "tolerance"
+    what = f"defect {defect.name!r} on {body.name}" if defect else (
+        f"tolerance on {body.name}" if perturb else f"body {body.name!r}")
     mass = (defect.mass if defect else None) or mass
     try:
         if perturb is None:
@@ -76,34 +77,76 @@ def build_system(body: Body, defect: Defect | None, mass: str, reference: dict[s
         else:
             model = body.compile(defect, mass=mass, perturb=perturb)
     except (DefectError, ValueError) as e:
-        raise DefectError(f"defect {name!r} on {body.name}{where}: {e}") from e
+        raise DefectError(f"{what}{where}: {e}") from e
     sig = _signature(model)
     changed = {k: (reference[k], v) for k, v in sig.items() if v != reference[k]}
     if changed:
         raise DefectError(
-            f"defect {name!r} on {body.name}{where} changes the model's size signature "
+            f"{what}{where} changes the model's size signature "
             f"{', '.join(f'{k} {a} -> {b}' for k, (a, b) in changed.items())}: the fast backend batches only "
             f"models of identical sizes; edit parameters, do not add or remove elements")
     return model
 
 
-def _resolve_body(body) -> Body:
-    if isinstance(body, Body):
-        return body
-    from components.bodies import BODIES  # the shipped bodies; a user passes a Body of their own
+def _as_body(body) -> Body:
+    if not isinstance(body, Body):
+        raise TypeError(f"body={body!r}: expected a Body (a shipped one's name resolves in components/registry.py)")
+    return body
 
-    if body not in BODIES:
-        raise ValueError(f"unknown body {body!r} (field 'body'); known: {sorted(BODIES)}, or pass a Body")
-    return BODIES[body]
+
+def _check_settings(body: Body, systems: list, reset: str, mass: str, backend: str, tolerance: float) -> None:
+    if reset not in RESETS:
+        raise ValueError(f"reset={reset!r} must be one of {RESETS}")
+    if mass not in MASS_MODES:
+        raise ValueError(f"mass={mass!r} must be one of {MASS_MODES}")
+    if backend not in BACKENDS:
+        raise ValueError(f"backend={backend!r} must be one of {BACKENDS}")
+    if not 0 <= tolerance < 1:
+        raise ValueError(f"tolerance={tolerance} must be in [0, 1)")
+    if tolerance > 0 and any(isinstance(d, Body) for d in systems):
+        raise ValueError("tolerance > 0 with systems given as bodies of their own: spread them in their files")
+    if (reset == "dm_control" or backend == "reference") and (body.dm_task is None or body.dm_physics is None):
+        raise ValueError(f"body {body.name!r} has no dm_task/dm_physics: "
+                         f"reset='dm_control' and backend='reference' need them")
+
+
+def _spread(systems: list, tolerance: float, tolerance_of: Defect | None) -> Defect | None:
+    """The defect whose parameters manufacturing tolerance spreads: given, else the fleet's defects."""
+    if tolerance_of is not None or tolerance == 0:
+        return tolerance_of
+    distinct = list(dict.fromkeys(d for d in systems if d is not None))
+    if not distinct:
+        raise ValueError("tolerance > 0 on a fleet without defects: pass tolerance_of (which parameters to spread)")
+    return Defect(*distinct, name="tolerance")
+
+
+def _frame_skip(body: Body, normal: mujoco.MjModel, control_timestep: float | None) -> int:
+    if control_timestep is None:
+        return body.frame_skip
+    from dm_control.rl.control import compute_n_steps
+
+    try:
+        return compute_n_steps(control_timestep, normal.opt.timestep)
+    except ValueError as e:
+        raise ValueError(f"control_timestep={control_timestep} for body {body.name!r}: {e}") from None
+
+
+def _action_bounds(body: Body, normal: mujoco.MjModel) -> tuple[torch.Tensor, torch.Tensor]:
+    if normal.nu != body.action_dim or not normal.actuator_ctrllimited.all():
+        raise ValueError(f"body {body.name!r}: action_dim={body.action_dim} with model.nu={normal.nu}; "
+                         f"every actuator needs a ctrlrange (the action spec's bounds)")
+    return tuple(torch.as_tensor(normal.actuator_ctrlrange[:, i], dtype=torch.float32) for i in (0, 1))
 
 
 class FleetEnv(SystemsEnv):
     """A batched environment of N body systems, ``batch_size=[num_probe]``.
 
     Args:
-        body: a ``Body`` or the name of a shipped one ("cheetah", "walker", "hopper", "quadruped", "ant").
-        systems: one entry per system: ``None`` (normal) or its defect (a ``Defect``, an edit or a
-            list of edits). Labels are ``entry is not None``.
+        body: a ``Body`` (the shipped ones and MJCF files by name: ``components/registry.py``).
+        systems: one entry per system: ``None`` (the nominal body), its defect (a ``Defect``, an
+            edit or a list of edits), or a ``Body`` of its own (e.g. one MJCF file per robot) whose
+            model has the nominal body's sizes. Labels are ``entry is not None`` unless given.
+        labels: ``[N]`` bools, the systems known to be anomalous (for a fleet of ``Body`` entries).
         num_probe, horizon, obs_noise, seed, reward_anomaly, device: see ``SystemsEnv``.
         reset: "paper" (non-root joints at nominal + U(-0.1, 0.1), zero velocity) or "dm_control"
             (the suite task's own ``initialize_episode``, settling included).
@@ -124,9 +167,10 @@ class FleetEnv(SystemsEnv):
 
     def __init__(
         self,
-        body: Body | str,
+        body: Body,
         systems: Sequence,
         *,
+        labels: Sequence[bool] | None = None,
         num_probe: int | None = None,
         horizon: int = 10,
         obs_noise: float = 0.0,
@@ -143,52 +187,28 @@ class FleetEnv(SystemsEnv):
         tolerance_seed: int | None = None,
         device: str = "cpu",
     ):
-        body_arg, body = body, _resolve_body(body)
-        systems = [as_defect(d) for d in systems]
-        if reset not in RESETS:
-            raise ValueError(f"reset={reset!r} must be one of {RESETS}")
-        if mass not in MASS_MODES:
-            raise ValueError(f"mass={mass!r} must be one of {MASS_MODES}")
-        if backend not in BACKENDS:
-            raise ValueError(f"backend={backend!r} must be one of {BACKENDS}")
-        if not 0 <= tolerance < 1:
-            raise ValueError(f"tolerance={tolerance} must be in [0, 1)")
-        if (reset == "dm_control" or backend == "reference") and (body.dm_task is None or body.dm_physics is None):
-            raise ValueError(f"body {body.name!r} has no dm_task/dm_physics: "
-                             f"reset='dm_control' and backend='reference' need them")
+        body = _as_body(body)
+        systems = [d if isinstance(d, Body) else as_defect(d) for d in systems]
+        _check_settings(body, systems, reset, mass, backend, tolerance)
         ids = np.arange(len(systems)) if system_ids is None else np.asarray(system_ids, dtype=np.int64)
         tolerance_seed = (0 if seed is None else seed) if tolerance_seed is None else tolerance_seed
-        if tolerance_of is None and tolerance > 0:
-            distinct = list(dict.fromkeys(d for d in systems if d is not None))
-            if not distinct:
-                raise ValueError("tolerance > 0 on a fleet without defects: "
-                                 "pass tolerance_of (which parameters to spread)")
-            tolerance_of = Defect(*distinct, name="tolerance")
+        tolerance_of = _spread(systems, tolerance, tolerance_of)
         normal = compile_system(body, None, mass)
         models = self._compile(body, systems, ids, normal, mass, tolerance, tolerance_of, tolerance_seed)
-        layout = Layout(normal)
-        frame_skip = body.frame_skip
-        if control_timestep is not None:
-            from dm_control.rl.control import compute_n_steps
-
-            try:
-                frame_skip = compute_n_steps(control_timestep, normal.opt.timestep)
-            except ValueError as e:
-                raise ValueError(f"control_timestep={control_timestep} for body {body.name!r}: {e}") from None
-        if normal.nu != body.action_dim or not normal.actuator_ctrllimited.all():
-            raise ValueError(f"body {body.name!r}: action_dim={body.action_dim} with model.nu={normal.nu}; "
-                             f"every actuator needs a ctrlrange (the action spec's bounds)")
-        low, high = (torch.as_tensor(normal.actuator_ctrlrange[:, i], dtype=torch.float32) for i in (0, 1))
-        super().__init__(labels=torch.tensor([d is not None for d in systems]), obs_dim=body.obs_dim,
-                         action_dim=body.action_dim, action_low=low, action_high=high, num_probe=num_probe,
-                         horizon=horizon, obs_noise=obs_noise, seed=None, device=device,
-                         reward_anomaly=reward_anomaly, system_ids=torch.as_tensor(ids))
-        self.body, self.systems, self.models, self.layout = body, systems, models, layout
+        frame_skip = _frame_skip(body, normal, control_timestep)
+        low, high = _action_bounds(body, normal)
+        labels = torch.tensor([d is not None for d in systems] if labels is None else list(labels), dtype=torch.bool)
+        if labels.shape != (len(systems),):
+            raise ValueError(f"labels: {tuple(labels.shape)} entries for {len(systems)} systems")
+        super().__init__(labels=labels, obs_dim=body.obs_dim, action_dim=body.action_dim, action_low=low,
+                         action_high=high, num_probe=num_probe, horizon=horizon, obs_noise=obs_noise, seed=None,
+                         device=device, reward_anomaly=reward_anomaly, system_ids=torch.as_tensor(ids))
+        self.body, self.systems, self.models, self.layout = body, systems, models, Layout(normal)
         # not "frame_skip": torchrl would wrap an env with that attribute in a FrameSkipTransform
         self.n_sub_steps, self.reset_mode, self.backend = frame_skip, reset, backend
         self.control_timestep = frame_skip * normal.opt.timestep
-        self._config = dict(body=body_arg, num_probe=num_probe, horizon=horizon, obs_noise=obs_noise, reset=reset,
-                            mass=mass, tolerance=tolerance, tolerance_of=tolerance_of,
+        self._config = dict(body=body, labels=labels.tolist(), num_probe=num_probe, horizon=horizon,
+                            obs_noise=obs_noise, reset=reset, mass=mass, tolerance=tolerance, tolerance_of=tolerance_of,
                             control_timestep=control_timestep, backend=backend, seed=seed, nthread=nthread,
                             tolerance_seed=tolerance_seed, device=device)
         self._qpos0 = np.stack([m.qpos0 for m in models])
@@ -197,9 +217,9 @@ class FleetEnv(SystemsEnv):
         self._rng = np.random.default_rng(0)
         if backend == "fast":
             nthread = len(os.sched_getaffinity(0)) if nthread is None else int(nthread)
-            self._sim = _FastBackend(body, layout, models, frame_skip, self.num_probe, nthread)
+            self._sim = _FastBackend(body, self.layout, models, frame_skip, self.num_probe, nthread)
         else:
-            self._sim = _ReferenceBackend(body, layout, models, frame_skip, self.num_probe)
+            self._sim = _ReferenceBackend(body, self.layout, models, frame_skip, self.num_probe)
         self._check_observation(normal)
         if seed is not None:
             self.set_seed(seed)
@@ -210,6 +230,8 @@ class FleetEnv(SystemsEnv):
         reference = _signature(normal)
 
         def build(defect, where, perturb=None):
+            if isinstance(defect, Body):  # a system with a model of its own
+                return build_system(defect, None, mass, reference, f" (system {where[0]} of the {body.name} fleet)")
             return build_system(body, defect, mass, reference, f" systems {where}", perturb)
 
         if tolerance == 0:
@@ -296,7 +318,8 @@ class FleetEnv(SystemsEnv):
         seed = self._config["seed"]
         factories = []
         for i, part in enumerate(np.array_split(np.arange(self.num_systems), k)):
-            config = dict(self._config, num_probe=num_probe, seed=None if seed is None else seed + 1 + i)
+            config = dict(self._config, num_probe=num_probe, seed=None if seed is None else seed + 1 + i,
+                          labels=[self._config["labels"][j] for j in part])
             factories.append(functools.partial(FleetEnv, systems=[self.systems[j] for j in part],
                                                system_ids=self.system_ids[part].tolist(), **config))
         return factories
@@ -519,53 +542,26 @@ class _ReferenceBackend:
 
 
 # ---------------------------------------------------------------------------- factory
-def make_fleet(
-    body: Body | str = "cheetah",
-    num_systems: int = 1000,
-    anomaly_ratio: float = 0.1,
-    defect=None,
-    num_probe: int | None = None,
-    horizon: int = 10,
-    obs_noise: float = 0.0,
-    reset: str = "paper",
-    mass: str = "density",
-    tolerance: float = 0.0,
-    control_timestep: float | None = None,
-    backend: str = "fast",
-    seed: int = 0,
-    reward_anomaly=None,
-    nthread: int | None = None,
-) -> FleetEnv:
+def make_fleet(body: Body, num_systems: int = 1000, anomaly_ratio: float = 0.1, defect=None, *, seed: int = 0,
+               **fleet_kwargs) -> FleetEnv:
     """A fleet of ``num_systems`` bodies, ``round(num_systems * anomaly_ratio)`` (half up) of them defective.
 
     The defective ones sit at seeded random positions (``intersad.anomalies.choose_anomalous``).
-    ``defect`` is a ``Defect``, an edit, a list of edits, a config's list of mappings
-    ``{kind, field, names, value | add | scale}`` or mapping
-    ``{name, mass, edits}`` (``intersad.defects.defect_from_config``), the name of a shipped defect
-    (``components.defects.DEFECTS``) or None (the body's shipped default). The defect is compiled
-    on the body here even when no system carries it, so a bad one fails before anything trains.
-    Other arguments: see ``FleetEnv``.
+    ``defect`` is a ``Defect``, an edit, a list of edits, or a config's list of mappings
+    ``{kind, field, names, value | add | scale}`` or mapping ``{name, mass, edits}``
+    (``intersad.spec_edits.defect_from_config``); it is compiled on the body here even when no system
+    carries it, so a bad one fails before anything trains. It is also what ``tolerance`` spreads.
+    ``fleet_kwargs``: ``FleetEnv``'s settings (``num_probe``, ``horizon``, ``obs_noise``, ``mass``...).
     """
-    from components.defects import DEFAULT_DEFECT, DEFECTS
-
-    body_obj = _resolve_body(body)
+    body = _as_body(body)
+    defect = as_defect(defect)
     defective = choose_anomalous(num_systems, anomaly_ratio, seed)
-    if defect is None:
-        defect = DEFAULT_DEFECT.get(body_obj.name)
-    if isinstance(defect, str):
-        if defect not in DEFECTS:
-            raise ValueError(f"unknown defect {defect!r} (field 'defect'); shipped: {sorted(DEFECTS)}, "
-                             f"or a list of edits {{kind, field, names, value|add|scale}}")
-        defect = DEFECTS[defect]
-    defect = defect_from_config(defect)
     if defective.any() and defect is None:
-        raise ValueError(f"body {body_obj.name!r} has no shipped defect: "
-                         f"pass defect= for anomaly_ratio={anomaly_ratio}")
+        raise ValueError(f"body {body.name!r}: anomaly_ratio={anomaly_ratio} needs a defect (field 'defect')")
+    mass = fleet_kwargs.get("mass", "density")
     if defect is not None and mass in MASS_MODES:
         # Compile it now even if no system carries it (a normal training fleet), so that a defect the
         # body cannot take is refused when the first fleet is built, not after training.
-        build_system(body_obj, defect, mass, _signature(compile_system(body_obj, None, mass)))
+        build_system(body, defect, mass, _signature(compile_system(body, None, mass)))
     systems = [defect if d else None for d in defective.tolist()]
-    return FleetEnv(body, systems, num_probe=num_probe, horizon=horizon, obs_noise=obs_noise, reset=reset, mass=mass,
-                    tolerance=tolerance, tolerance_of=defect, control_timestep=control_timestep, backend=backend,
-                    seed=seed, reward_anomaly=reward_anomaly, nthread=nthread)
+    return FleetEnv(body, systems, tolerance_of=defect, seed=seed, **fleet_kwargs)

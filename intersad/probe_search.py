@@ -31,9 +31,9 @@ from typing import Callable
 import torch
 from tqdm import tqdm
 
-from components.policies import OpenLoopSequence
 from intersad.checkpoint import atomic_save
 from intersad.config import ConfigError
+from intersad.probes import OpenLoopSequence
 from intersad.tracking import rewind
 
 

@@ -19,12 +19,12 @@ from dataclasses import dataclass
 import mujoco
 import numpy as np
 
-from components.detectors import make_detector
-from intersad.defects import Defect, SpecEdit
+from intersad.detectors import as_detector, seeded
 from intersad.evaluation import probe
 from intersad.features import features
-from intersad.fleet import FleetEnv, _resolve_body
+from intersad.fleet import FleetEnv, _as_body
 from intersad.metrics import roc_auc
+from intersad.spec_edits import Defect, SpecEdit
 
 KINDS = ("radius", "density", "gear", "damping")  # the perturbation kinds, in the order they are drawn
 
@@ -90,8 +90,8 @@ class SensitivityProxy:
     (joint damping is revealed by almost any probe) from drowning the others.
 
     Args:
-        body: a ``Body`` or a shipped body's name.
-        detectors: detector names (``components.detectors.DETECTORS``) the probe is scored with.
+        body: a ``Body``.
+        detectors: ``{name: detector}``, the unfitted detectors the probe is scored with.
         seed: draws the perturbations, their placement, initial states and noise.
         fleet_kwargs: ``FleetEnv`` settings; give the test protocol's (``obs_noise``,
             ``control_timestep``, ``reset``, ``mass``, ``horizon``) so the proxy asks about the probe
@@ -99,15 +99,15 @@ class SensitivityProxy:
     """
 
     def __init__(self, body, *, ranges: PerturbationRanges = PerturbationRanges(), num_normal: int = 450,
-                 per_group: int = 50, draws: int = 2, detectors=("iforest",), feature: str = "state", seed: int = 0,
+                 per_group: int = 50, draws: int = 2, detectors: dict, feature: str = "state", seed: int = 0,
                  **fleet_kwargs):
         if num_normal < 1 or per_group < 1 or draws < 1:
             raise ValueError(f"SensitivityProxy needs num_normal, per_group and draws >= 1, "
                              f"got {num_normal}, {per_group}, {draws}")
-        detectors = [detectors] if isinstance(detectors, str) else list(detectors)
+        detectors = {name: as_detector(d) for name, d in dict(detectors).items()}
         if not detectors:
             raise ValueError("SensitivityProxy needs at least one detector (field 'detectors')")
-        body = _resolve_body(body)
+        body = _as_body(body)
         targets = _targets(body.spec())
         kinds = [k for k in KINDS if getattr(ranges, k) and targets[k][2]]
         if not kinds:
@@ -125,19 +125,17 @@ class SensitivityProxy:
         self.fleet = FleetEnv(body, [systems[i] for i in order], seed=seed, **fleet_kwargs)
         self.group_of = np.asarray(group_of)[order]
         self.detectors, self.feature, self.seed = detectors, feature, seed
-        for name in detectors:  # an unknown name fails here, not in the middle of a search
-            make_detector(name)
 
     def scores(self, policy) -> dict[str, dict[str, float]]:
         """``{detector: {"kind/draw": ROC-AUC}}`` under ``policy`` (same initial states and noise every call)."""
         self.fleet.set_seed(self.seed)
         x = features(probe(self.fleet, policy), kind=self.feature)
         out = {}
-        for name in self.detectors:
+        for name, unfitted in self.detectors.items():
             out[name] = {}
             for g, group in enumerate(self.groups):
                 rows = np.flatnonzero((self.group_of == -1) | (self.group_of == g))
-                detector = make_detector(name, random_state=self.seed)
+                detector = seeded(unfitted, self.seed)
                 out[name][group] = roc_auc(self.group_of[rows] == g, detector.fit(x[rows]).decision_scores_)
         return out
 

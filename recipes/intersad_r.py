@@ -11,17 +11,15 @@ every loop with ``intersad_t.py``; the two differ in their components.
 """
 
 import hydra
-from omegaconf import DictConfig
+from omegaconf import DictConfig, OmegaConf
 from tensordict.nn import TensorDictSequential
 from torchrl.modules import AdditiveGaussianModule
 
-from components.detectors import DETECTORS
-from components.encoders import ENCODERS, make_decoder, make_encoder
-from components.policies import make_policy
+from components import registry
+from components.registry import build, rule
 from components.rra import RRA, env_pull
-from components.users import make_users
 from intersad import keys
-from intersad.anomalies import RewardBias, RewardScale, choose_anomalous
+from intersad.anomalies import choose_anomalous
 from intersad.config import (
     ConfigError,
     batch_fits_fleet,
@@ -38,15 +36,13 @@ from intersad.config import (
 )
 from intersad.evaluation import Method, evaluate, random_probing, tables
 from intersad.features import FEATURE_KINDS
-from intersad.fleet import make_fleet
 from intersad.losses import SEN_FORMS, RewardPredictionLoss, SENLoss
-from intersad.pipeline import Run, variants
 from intersad.replay import make_trajectory_buffer
+from intersad.run import Run, variants
 
-REWARD_ANOMALIES = {"scale": RewardScale, "bias": RewardBias}
 # What each config key may be; checked before anything is built (intersad/config.py).
 RULES = {
-    **recipe_rules(detectors=DETECTORS, encoders=ENCODERS, features=FEATURE_KINDS),
+    **recipe_rules(features=FEATURE_KINDS), **registry.part_rules(),
     "env.kind": choice("users", "fleet"), "env.horizon": integer(min=1), "env.obs_noise": number(min=0),
     "train.explore_std": number(min=0), "anomaly.strengths": numbers(min_len=1),
     "model.reward_hidden": integer(min=1), "sen.form": choice(*SEN_FORMS), "sen.target": choice("reward", "embedding"),
@@ -56,12 +52,14 @@ RULES = {
 }
 
 
-def reward_anomaly_known(cfg):
-    if cfg.env.kind == "fleet" and cfg.env.reward_anomaly not in REWARD_ANOMALIES:
-        return f"env.reward_anomaly={cfg.env.reward_anomaly}: must be one of {sorted(REWARD_ANOMALIES)}"
+def env_part_known(cfg):  # the part the env kind reads: its user simulator, or its reward anomaly
+    key, part = ("env.simulator", "users") if cfg.env.kind == "users" else ("env.reward_anomaly", "reward_anomaly")
+    problem = rule(part)(OmegaConf.select(cfg, key))
+    if problem:
+        return f"{key}={OmegaConf.select(cfg, key)}: {problem}"
 
 
-CHECKS = (enough_test_anomalies, batch_fits_fleet, reward_anomaly_known)
+CHECKS = (enough_test_anomalies, batch_fits_fleet, env_part_known)
 
 
 @hydra.main(config_path="config/intersad_r", config_name="config", version_base=None)
@@ -74,12 +72,13 @@ def main(cfg: DictConfig) -> None:
     # Fleets: users who fake clicks (a = share of faked items), or robots with a miscalibrated reward sensor.
     def systems(num, anomaly_ratio, strength, seed, num_probe=None):
         if env_cfg.kind == "users":
-            return make_users(env_cfg.name, num_users=num, anomaly_ratio=anomaly_ratio, fake_click_ratio=strength,
-                              num_probe=num_probe, horizon=env_cfg.horizon, seed=seed,
-                              weights_dir=env_cfg.weights_dir, obs_noise=env_cfg.obs_noise)
-        sensor = REWARD_ANOMALIES[env_cfg.reward_anomaly](choose_anomalous(num, anomaly_ratio, seed=seed), strength)
-        return make_fleet(env_cfg.body, num_systems=num, anomaly_ratio=0.0, num_probe=num_probe,
-                          horizon=env_cfg.horizon, obs_noise=env_cfg.obs_noise, seed=seed, reward_anomaly=sensor)
+            return build("users", env_cfg.simulator, num_users=num, anomaly_ratio=anomaly_ratio,
+                         fake_click_ratio=strength, num_probe=num_probe, horizon=env_cfg.horizon, seed=seed,
+                         weights_dir=env_cfg.weights_dir, obs_noise=env_cfg.obs_noise)
+        anomalous = choose_anomalous(num, anomaly_ratio, seed=seed)
+        sensor = build("reward_anomaly", env_cfg.reward_anomaly, anomalous, strength)
+        return registry.make_fleet(env_cfg, num_systems=num, anomaly_ratio=0.0, num_probe=num_probe, seed=seed,
+                                   reward_anomaly=sensor)
 
     def train_fleet(seed):  # normal systems only: training never sees an anomaly
         return systems(cfg.train.num_systems, 0.0, cfg.anomaly.strengths[0], seed, num_probe=cfg.train.batch_size)
@@ -95,11 +94,10 @@ def main(cfg: DictConfig) -> None:
     methods = []
     runs = [(s, v) for s in run.training_seeds() for v in variants("InterSAD-R", cfg.baselines.ablations)]
     for seed, variant in runs:
-        pi = make_policy(obs_dim, action_dim, hidden=tuple(cfg.policy.hidden))
-        enc = make_encoder(cfg.model.encoder, obs_dim, action_dim, hidden=cfg.model.hidden,
-                           embed_dim=cfg.model.embed_dim, horizon=T)
-        dec = make_decoder("lstm", obs_dim, action_dim, target="reward", hidden=cfg.model.reward_hidden,
-                           embed_dim=cfg.model.embed_dim)
+        pi = build("policy", cfg.policy, obs_dim=obs_dim, action_dim=action_dim)
+        sizes = dict(obs_dim=obs_dim, action_dim=action_dim, embed_dim=cfg.model.embed_dim, horizon=T)
+        enc = build("encoder", cfg.model.encoder, hidden=cfg.model.hidden, **sizes)
+        dec = build("decoder", cfg.model.decoder, target="reward", hidden=cfg.model.reward_hidden, **sizes)
         if cfg.sen.target == "embedding":
             sen = SENLoss(pi, enc, form=cfg.sen.form, relative_eps=cfg.sen.relative_eps)
         else:  # reward
@@ -119,11 +117,12 @@ def main(cfg: DictConfig) -> None:
             buffer=make_trajectory_buffer(cfg.replay.capacity, scratch_dir=run.replay_storage(variant, seed),
                                           batch_size=cfg.train.batch_size),
         )
-        methods.append(Method(variant.name, pi, cfg.test.detector, cfg.test.feature, seed=seed))
+        methods.append(Method(variant.name, pi, build("detector", cfg.test.detector), cfg.test.feature, seed=seed))
 
     # Methods: detectors score the reward sequence each probe returns.
     if cfg.baselines.random:
-        methods += random_probing("RR", T, action_dim, "reward")
+        methods += random_probing("RR", T, action_dim, "reward",
+                                  {registry.label(d): build("detector", d) for d in cfg.baselines.detectors})
     if cfg.baselines.rra:
         rounds = cfg.baselines.rra_rounds
         methods.append(Method("RRA", None, scorer=lambda fleet, seed: RRA(max_rounds=rounds).fit(

@@ -13,13 +13,13 @@ import hydra
 import torch
 from omegaconf import DictConfig
 
-from components.detectors import DETECTORS
-from components.encoders import ENCODERS, make_decoder, make_encoder
-from components.policies import make_policy
-from intersad.bodies import MASS_MODES, RESETS
+from components import registry
+from components.registry import build, rule
+from intersad.body_contract import MASS_MODES, RESETS
 from intersad.config import (
     ConfigError,
     batch_fits_fleet,
+    body_files,
     boolean,
     choice,
     enough_test_anomalies,
@@ -34,34 +34,36 @@ from intersad.config import (
 )
 from intersad.ddpg import train_ddpg
 from intersad.evaluation import Method, evaluate, random_probing, response_spread, tables
-from intersad.fleet import BACKENDS, make_fleet
+from intersad.fleet import BACKENDS
 from intersad.keys import OBS
 from intersad.losses import SEN_FORMS, ReconstructionLoss, SENLoss
-from intersad.pipeline import ABLATIONS, Run, variants
 from intersad.replay import make_trajectory_buffer
+from intersad.run import ABLATIONS, Run, variants
 from intersad.sensitivity import KINDS, PerturbationRanges, SensitivityProxy
 
 # What each config key may be; checked before anything is built (intersad/config.py).
 RULES = {
-    **recipe_rules(detectors=DETECTORS, encoders=ENCODERS, features=("state", "trajectory")),
+    **recipe_rules(features=("state", "trajectory")), **registry.part_rules(), "env.body": registry.body_rule,
     "test.feature": choice("state", "trajectory", why="InterSAD-T's probe is an open-loop sequence, no encoder"),
     "env.mass": choice(*MASS_MODES), "env.reset": choice(*RESETS), "env.backend": choice(*BACKENDS),
     "env.horizon": integer(min=1), "env.tolerance": number(min=0, max=1, open_max=True),
     "env.obs_noise": number(min=0), "env.control_timestep": optional(number(min=0, open_min=True)),
-    "train.contamination": number(min=0, max=1, open_max=True),
+    "train.anomaly_ratio": number(min=0, max=1, open_max=True),
     "search.initial": integer(min=1), "search.generations": integer(min=0), "search.population": integer(min=1),
     "search.elites": integer(min=1), "search.mutation_std": number(min=0, open_min=True),
     "proxy.num_normal": integer(min=2), "proxy.per_group": integer(min=1), "proxy.draws": integer(min=1),
     **{f"proxy.{kind}": optional(interval) for kind in KINDS},
-    "proxy.detectors": subset(*DETECTORS, min_len=1), "proxy.seed_offset": integer(min=0),
+    "proxy.detectors": rule("detector", many=True), "proxy.seed_offset": integer(min=0),
     "train.population": boolean, "sen.form": choice(*SEN_FORMS), "model.normalize_obs": boolean,
     "baselines.random": boolean, "baselines.paper_loop": boolean, "baselines.ddpg": boolean,
-    "baselines.ablations": subset(*ABLATIONS), "baselines.ddpg_iterations": integer(min=1),
+    "baselines.ablations": subset(*ABLATIONS), "baselines.ddpg_detector": rule("detector"),
+    "baselines.ddpg_iterations": integer(min=1),
     "baselines.ddpg_updates": integer(min=0), "baselines.ddpg_checkpoint_every": integer(min=1),
 }
 CHECKS = (enough_test_anomalies, batch_fits_fleet)
 
 
+@body_files  # body=path/to/robot.xml
 @hydra.main(config_path="config/intersad_t", config_name="config", version_base=None)
 @one_line_errors
 def main(cfg: DictConfig) -> None:
@@ -70,43 +72,43 @@ def main(cfg: DictConfig) -> None:
 
     # Fleets: the training fleet is probed B systems at a time; each test repeat is a new fleet.
     def train_fleet(seed, num_probe=cfg.train.batch_size):
-        return make_fleet(**cfg.env, num_systems=cfg.train.num_systems, anomaly_ratio=cfg.train.contamination,
-                          num_probe=num_probe, seed=seed)
+        return registry.make_fleet(cfg.env, num_systems=cfg.train.num_systems, anomaly_ratio=cfg.train.anomaly_ratio,
+                                   num_probe=num_probe, seed=seed)
 
     def test_fleet(seed, defect=cfg.env.defect):
-        return make_fleet(**{**cfg.env, "defect": defect}, num_systems=cfg.test.num_systems,
-                          anomaly_ratio=cfg.test.anomaly_ratio, seed=seed)
+        return registry.make_fleet(cfg.env, defect=defect, num_systems=cfg.test.num_systems,
+                                   anomaly_ratio=cfg.test.anomaly_ratio, seed=seed)
 
     # The defects the test fleets carry: env.defect, or each of test.defects in turn (one table each,
     # the probes trained once); a defect the body cannot take is refused here, before any training.
     test_defects = list(cfg.test.defects) if cfg.test.defects else [cfg.env.defect]
     for defect in test_defects:
         try:
-            make_fleet(**{**cfg.env, "defect": defect}, num_systems=1, anomaly_ratio=0.0)
+            registry.make_fleet(cfg.env, defect=defect, num_systems=1, anomaly_ratio=0.0)
         except ValueError as e:  # DefectError included
             raise ConfigError(f"{'test.defects' if cfg.test.defects else 'env.defect'}={defect}: {e}") from e
 
     probe_spec = train_fleet(cfg.seed)
     obs_dim, action_dim = probe_spec.observation_spec[OBS].shape[-1], probe_spec.action_spec.shape[-1]
 
-    # Models: policy (400-300 MLP, tanh), encoder and decoder over the T-step (s, a) sequence.
+    # Models (components/registry.py): policy (400-300 MLP, tanh), encoder and decoder over the T-step (s, a) sequence.
     def policy():
-        return make_policy(obs_dim, action_dim, hidden=tuple(cfg.policy.hidden))
+        return build("policy", cfg.policy, obs_dim=obs_dim, action_dim=action_dim)
 
-    def encoder():
-        return make_encoder(cfg.model.encoder, obs_dim, action_dim, hidden=cfg.model.hidden,
-                            embed_dim=cfg.model.embed_dim, horizon=cfg.env.horizon)
+    sizes = dict(obs_dim=obs_dim, action_dim=action_dim, hidden=cfg.model.hidden, embed_dim=cfg.model.embed_dim,
+                 horizon=cfg.env.horizon)
 
     # The sensitivity proxy InterSAD-T's probe search maximises: nominal bodies and randomly perturbed
     # ones (never a test defect), probed under the test protocol's physics and noise.
-    detector, feature = cfg.test.detector, cfg.test.feature
+    detector, feature = build("detector", cfg.test.detector), cfg.test.feature
+    proxy_detectors = registry.detectors(cfg.proxy.detectors)
     protocol = {k: cfg.env[k] for k in ("obs_noise", "control_timestep", "reset", "mass", "horizon", "backend")}
     p = cfg.proxy
     ranges = PerturbationRanges(**{k: (None if p[k] is None else tuple(p[k])) for k in KINDS})
 
     def proxy(seed):
-        return SensitivityProxy(cfg.env.body, ranges=ranges, num_normal=p.num_normal, per_group=p.per_group,
-                                draws=p.draws, detectors=list(p.detectors), feature=feature,
+        return SensitivityProxy(registry.body(cfg.env.body), ranges=ranges, num_normal=p.num_normal,
+                                per_group=p.per_group, draws=p.draws, detectors=proxy_detectors, feature=feature,
                                 seed=p.seed_offset + seed, **protocol)
 
     # Every trained method once per training seed; each seed's results are its own, the table pools them.
@@ -117,10 +119,10 @@ def main(cfg: DictConfig) -> None:
         sensitivity = proxy(seed)
         found = run.search("InterSAD-T", seed=seed, objective=sensitivity, horizon=cfg.env.horizon,
                            action_dim=action_dim)
-        methods.append(Method("InterSAD-T", found.probe, found.detector, feature, seed=seed))
+        methods.append(Method("InterSAD-T", found.probe, proxy_detectors[found.detector], feature, seed=seed))
         if cfg.baselines.random:
-            methods.append(Method("RS-selected", found.rs_selected, sensitivity.best_detector(found.rs_selected)[0],
-                                  feature, seed=seed))
+            best = sensitivity.best_detector(found.rs_selected)[0]
+            methods.append(Method("RS-selected", found.rs_selected, proxy_detectors[best], feature, seed=seed))
 
         if cfg.baselines.ddpg:
             ddpg_actor = train_ddpg(train_fleet(seed), policy(), iterations=cfg.baselines.ddpg_iterations,
@@ -128,9 +130,11 @@ def main(cfg: DictConfig) -> None:
                                     progress=run.progress, checkpointer=run.checkpointer("DDPG", seed),
                                     checkpoint_every=cfg.baselines.ddpg_checkpoint_every, logger=run.logger,
                                     name=f"DDPG/seed{seed}")
-            methods.append(Method("DDPG-iForest", ddpg_actor, "iforest", "state", seed=seed))
+            methods.append(Method(f"DDPG-{registry.label(cfg.baselines.ddpg_detector)}", ddpg_actor,
+                                  build("detector", cfg.baselines.ddpg_detector), "state", seed=seed))
     if cfg.baselines.random:
-        methods += random_probing("RS", cfg.env.horizon, action_dim, "state")
+        methods += random_probing("RS", cfg.env.horizon, action_dim, "state",
+                                  {registry.label(d): build("detector", d) for d in cfg.baselines.detectors})
 
     # The paper's loop and its ablations: SEN moves a policy, reconstruction trains the encoder-decoder.
     # With train.population a variant's seeds train together, one batch (intersad/population.py).
@@ -142,8 +146,8 @@ def main(cfg: DictConfig) -> None:
         members = {}
         for seed, select_fleet in select_fleets.items():
             torch.manual_seed(seed)  # the same networks whether the seed trains alone or in a population
-            pi, enc = policy(), encoder()
-            dec = make_decoder("lstm", obs_dim, action_dim, hidden=cfg.model.hidden, embed_dim=cfg.model.embed_dim)
+            pi, enc = policy(), build("encoder", cfg.model.encoder, **sizes)
+            dec = build("decoder", cfg.model.decoder, **sizes)
             members[seed] = dict(
                 env=train_fleet(seed),
                 policy=pi,

@@ -1,40 +1,40 @@
-"""Score a new fleet with a trained checkpoint, without retraining.
+"""Score a new labelled fleet like the checkpoint's test fleets, without retraining.
 
     python recipes/score.py runs/intersad_t/cheetah-.../checkpoints/intersad_t/seed0/checkpoint.pt
     python recipes/score.py CKPT --systems 500 --anomaly-ratio 0.05 --seed 7 --detector lof
     python recipes/score.py CKPT --set env.weights_dir=/data/virtualtaobao   # any stored setting
 
-Builds a fleet of the kind the checkpoint was trained on (its stored config), probes every
-system once with the trained policy, scores the checkpoint's feature, and prints ROC-AUC / AP
-against the fleet's hidden labels plus the ten most anomalous systems. A relative path in the
-stored config (``env.weights_dir``) is read from the directory the run was started in.
-A bad checkpoint or option prints one line (``error: ...``) and exits with status 2.
+Builds a fleet of the kind the checkpoint was tested on (its stored config: bodies with their
+defect, or recommender users with fake clicks), screens it (``intersad.screening.screen`` writes
+scores.csv and ranking.png into ``--out``, default scores/ beside the checkpoint) and prints
+ROC-AUC / AP against the fleet's hidden labels plus the ten most anomalous systems. To screen a
+fleet of your own, use ``intersad screen``.
+A relative path in the stored config (``env.weights_dir``) is read from the directory the run
+was started in. A bad checkpoint or option prints one line (``error: ...``) and exits with status 2.
 """
 
 import argparse
 from pathlib import Path
 
-import numpy as np
 from omegaconf import OmegaConf
 
-from components.users import make_users
+from components import registry
+from components.cli import checkpoint_method
 from intersad.checkpoint import load_checkpoint
 from intersad.config import ConfigError, one_line_errors
-from intersad.evaluation import Method, probe, score, unstable_systems
-from intersad.fleet import make_fleet
-from intersad.metrics import detection_metrics
+from intersad.screening import screen
 
 
 def make_systems(config: dict, num: int, anomaly_ratio: float, seed: int):
     """A test fleet like the one the checkpoint's run was evaluated on."""
     env = config["env"]
-    if "body" in config:  # an InterSAD-T run: a fleet of bodies with the run's physics settings
-        return make_fleet(**env, num_systems=num, anomaly_ratio=anomaly_ratio, seed=seed)
-    if env["kind"] == "users":
-        return make_users(env["name"], num_users=num, anomaly_ratio=anomaly_ratio,
-                          fake_click_ratio=config["anomaly"]["strengths"][0], horizon=env["horizon"], seed=seed,
-                          weights_dir=env["weights_dir"], obs_noise=env["obs_noise"])
-    raise ValueError(f"scoring a checkpoint of env.kind={env['kind']!r} is not supported; build its fleet yourself")
+    if "body" in env and env.get("kind", "fleet") == "fleet" and "reward_anomaly" not in env:  # InterSAD-T
+        return registry.make_fleet(env, num_systems=num, anomaly_ratio=anomaly_ratio, seed=seed)
+    if env.get("kind") == "users":
+        return registry.build("users", env.get("simulator", env["name"]), num_users=num, anomaly_ratio=anomaly_ratio,
+                              fake_click_ratio=config["anomaly"]["strengths"][0], horizon=env["horizon"], seed=seed,
+                              weights_dir=env["weights_dir"], obs_noise=env["obs_noise"])
+    raise ValueError(f"scoring a checkpoint of env.kind={env.get('kind')!r} is not supported; build its fleet yourself")
 
 
 def started_in(checkpoint: Path, run_dir: str) -> Path | None:
@@ -64,6 +64,8 @@ def main(argv=None) -> dict:
     parser.add_argument("--detector", default=None,
                         help="default: the one the checkpoint chose, else the run's test detector")
     parser.add_argument("--feature", default=None, help="default: the run's test feature")
+    parser.add_argument("--out", default=None, help="where scores.csv and ranking.png go (default: scores/ beside "
+                        "the checkpoint)")
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                         help="override a stored setting, e.g. env.weights_dir=DIR (repeatable)")
     args = parser.parse_args(argv)
@@ -78,26 +80,25 @@ def main(argv=None) -> dict:
         config = OmegaConf.to_container(OmegaConf.merge(config, OmegaConf.from_dotlist(args.set)))
     except Exception as e:  # a malformed KEY=VALUE
         raise ConfigError(f"--set {args.set}: {' '.join(str(e).split())}") from e
-    modules, test = state["modules"], config["test"]
-    ratio = test["anomaly_ratio"] if args.anomaly_ratio is None else args.anomaly_ratio
+    ratio = config["test"]["anomaly_ratio"] if args.anomaly_ratio is None else args.anomaly_ratio
     try:
         fleet = make_systems(config, args.systems, ratio, args.seed)
     except FileNotFoundError as e:  # a model file of the user simulator
         raise ConfigError(f"env.weights_dir={config['env'].get('weights_dir')}: {e}") from e
-    encoder = getattr(modules.get("model_loss"), "encoder", None)  # a searched probe has no encoder
-    detector = args.detector or state["extra"].get("detector") or test["detector"]  # a search chose its own
-    method = Method("checkpoint", modules["policy"], detector,
-                    args.feature or test["feature"], encoder=encoder)
-    td = probe(fleet, method.policy(0))
-    _, scores = score(td, method, args.seed)
-    metrics = detection_metrics(fleet.labels.numpy(), scores)
-    print(f"{state['body']}: {args.systems} systems, checkpoint at iteration {state['iteration']}")
-    print(" ".join(f"{k}={v:.3f}" for k, v in metrics.items()))
-    print("most anomalous systems:", scores.argsort()[::-1][:10].tolist())
-    unstable = np.flatnonzero(unstable_systems(td)).tolist()
-    if unstable:
-        print(f"unstable while probed (ranked first): {len(unstable)} systems {unstable[:20]}")
-    return metrics
+    out = Path(args.checkpoint).parent / "scores" if args.out is None else Path(args.out)
+    if args.feature:
+        config["test"]["feature"] = args.feature
+    found = screen(fleet, checkpoint_method({**state, "config": config}, args.detector), out,
+                   labels=fleet.labels.numpy(), seed=args.seed)
+    print(f"{state['body']}: {args.systems} systems, checkpoint at iteration {state['iteration']}; wrote {out}/")
+    if found["metrics"] is None:
+        print(f"no metrics: the fleet's {int(fleet.labels.sum())} anomalous systems leave one class only")
+    else:
+        print(" ".join(f"{k}={v:.3f}" for k, v in found["metrics"].items()))
+    print("most anomalous systems:", [int(name) for name, _, _ in found["top"]])
+    if found["unstable"].any():
+        print(f"unstable while probed (ranked first): {int(found['unstable'].sum())} systems")
+    return found["metrics"]
 
 
 if __name__ == "__main__":

@@ -42,7 +42,7 @@ ROOT = Path(__file__).resolve().parent.parent
 TESTS = {
     "intersad/systems.py": ["tests/test_fleet.py", "tests/test_bodies.py", "tests/test_population.py"],
     "intersad/fleet.py": ["tests/test_fleet.py", "tests/test_bodies.py"],
-    "intersad/defects.py": ["tests/test_defects.py"],
+    "intersad/spec_edits.py": ["tests/test_defects.py"],
     "intersad/losses.py": ["tests/test_losses.py"],
     "intersad/training.py": ["tests/test_training.py", "tests/test_population.py"],
     "intersad/population.py": ["tests/test_population.py"],

@@ -11,9 +11,11 @@ from dm_control.rl.control import flatten_observation
 from scipy import stats
 from torchrl.envs.utils import check_env_specs
 
-from components.bodies import ANT, BODIES, CHEETAH
-from intersad.bodies import FULLPHYSICS, Body, Layout, Readout, dm_control_state, load_spec
-from intersad.fleet import FleetEnv, make_fleet
+from components import registry
+from components.bodies import ANT, CHEETAH
+from components.registry import BODIES
+from intersad.body_contract import FULLPHYSICS, Body, Layout, Readout, dm_control_state, load_spec
+from intersad.fleet import FleetEnv
 
 SUITE_TASKS = {"cheetah": "run", "walker": "walk", "hopper": "hop", "quadruped": "walk"}
 
@@ -31,7 +33,7 @@ def _visited_states(body: str) -> np.ndarray:
     """Physics states a fleet passes through under random actions, from both reset distributions."""
     states = []
     for reset in ("paper", "dm_control"):
-        fleet = make_fleet(body, num_systems=4, anomaly_ratio=0.0, reset=reset, mass="settotalmass", seed=3)
+        fleet = registry.make_fleet(body, num_systems=4, anomaly_ratio=0.0, reset=reset, mass="settotalmass", seed=3)
         td = fleet.reset()
         g = torch.Generator().manual_seed(0)
         for _ in range(fleet.horizon):
@@ -91,7 +93,7 @@ def test_ant_is_dm_controls_ant_on_a_floor():
     assert model.dof_damping[:6].sum() == 0 and model.dof_armature.sum() == 0 and model.jnt_stiffness[0] == 0
     # standing at nominal: the feet touch the floor, the ant rests on them for 1 s of zero action
     # (without armature it sinks on its legs' springs, its torso, radius .25, stays off the floor)
-    fleet = make_fleet("ant", num_systems=2, anomaly_ratio=0.0, horizon=50, seed=0)
+    fleet = registry.make_fleet("ant", num_systems=2, anomaly_ratio=0.0, horizon=50, seed=0)
     assert fleet.control_timestep == pytest.approx(0.02)
     td = fleet.reset()
     for _ in range(50):
@@ -123,7 +125,7 @@ def test_visual_assets_stripped():
 
 def test_paper_reset_is_joint_noise_around_nominal():
     n = 300
-    fleet = make_fleet("cheetah", num_systems=n, anomaly_ratio=0.0, seed=1)
+    fleet = registry.make_fleet("cheetah", num_systems=n, anomaly_ratio=0.0, seed=1)
     draws = []
     for _ in range(2):
         fleet.reset()
@@ -195,7 +197,7 @@ CARTPOLE = Body(
 
 
 def test_user_body_in_a_fleet():
-    from intersad.defects import geom_length
+    from intersad.spec_edits import geom_length
 
     fleet = FleetEnv(CARTPOLE, [None, None, geom_length("pole", scale=1.5)], horizon=5, seed=0)
     check_env_specs(fleet)
@@ -250,7 +252,7 @@ BALL = Body(name="ball", spec=lambda: load_spec(_BALL), observation=lambda r: np
 
 
 def test_a_system_mujoco_raises_on_is_frozen_and_flagged_while_the_rest_goes_on():
-    from intersad.defects import geom_radius
+    from intersad.spec_edits import geom_radius
 
     fleet = FleetEnv(BALL, [None, geom_radius("ball", value=0.99), None], horizon=5, seed=0)
     td = fleet.reset()
@@ -268,7 +270,7 @@ def test_a_system_mujoco_raises_on_is_frozen_and_flagged_while_the_rest_goes_on(
 
 def test_a_system_mujoco_cannot_start_is_flagged_at_its_first_step_while_the_rest_goes_on():
     """A ball that starts in contact (radius past its height) makes MuJoCo raise at reset itself."""
-    from intersad.defects import geom_radius
+    from intersad.spec_edits import geom_radius
 
     fleet = FleetEnv(BALL, [None, geom_radius("ball", value=1.02), None], horizon=3, seed=0)
     td = fleet.reset()

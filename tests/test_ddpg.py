@@ -8,6 +8,7 @@ from torch import nn
 from torchrl.envs import ExcludeTransform, TransformedEnv
 from torchrl.envs.utils import ExplorationType, check_env_specs, set_exploration_type
 
+from components import registry
 from intersad import keys
 from intersad.ddpg import make_critic, make_loss, train_ddpg
 from intersad.systems import SystemsEnv
@@ -136,9 +137,8 @@ def test_ou_exploration_and_bad_arguments():
 
 
 def test_trains_the_project_policy_on_the_cheetah_fleet():
-    fleet = pytest.importorskip("intersad.fleet")
     policies = pytest.importorskip("components.policies")
-    env = fleet.make_fleet("cheetah", num_systems=8, anomaly_ratio=0.0, num_probe=8, horizon=10, obs_noise=0.05)
+    env = registry.make_fleet("cheetah", num_systems=8, anomaly_ratio=0.0, num_probe=8, horizon=10, obs_noise=0.05)
     actor = policies.make_policy(env.observation_spec[keys.OBS].shape[-1], env.action_spec.shape[-1], hidden=(32, 32))
     before = params(actor)
     logged = []
@@ -153,11 +153,10 @@ def test_an_interrupted_ddpg_resumes_to_the_uninterrupted_actor(tmp_path, explor
     state) and resumed from its checkpoint, DDPG ends on the same actor, bit for bit."""
     from components.policies import make_policy
     from intersad.checkpoint import Checkpointer
-    from intersad.fleet import make_fleet
 
     def run(directory, iterations):
         torch.manual_seed(0)
-        env = make_fleet("cheetah", num_systems=40, anomaly_ratio=0.0, num_probe=16, obs_noise=0.02, seed=0)
+        env = registry.make_fleet("cheetah", num_systems=40, anomaly_ratio=0.0, num_probe=16, obs_noise=0.02, seed=0)
         actor = make_policy(17, 6, hidden=(32, 32))
         train_ddpg(env, actor, iterations=iterations, updates_per_iteration=5, seed=0, exploration=exploration,
                    checkpointer=Checkpointer(directory, body="cheetah"), checkpoint_every=1)
@@ -171,7 +170,6 @@ def test_an_interrupted_ddpg_resumes_to_the_uninterrupted_actor(tmp_path, explor
 
 def test_ddpg_logs_every_iteration_under_its_name():
     from components.policies import make_policy
-    from intersad.fleet import make_fleet
 
     class Recorder:
         def __init__(self):
@@ -181,7 +179,7 @@ def test_ddpg_logs_every_iteration_under_its_name():
             self.rows.append((key, step))
 
     logger = Recorder()
-    env = make_fleet("cheetah", num_systems=20, anomaly_ratio=0.0, num_probe=8, horizon=5, seed=0)
+    env = registry.make_fleet("cheetah", num_systems=20, anomaly_ratio=0.0, num_probe=8, horizon=5, seed=0)
     train_ddpg(env, make_policy(17, 6, hidden=(16, 16)), iterations=3, updates_per_iteration=2, warmup_frames=40,
                batch_size=16, seed=0, logger=logger, name="DDPG/seed0")
     assert {step for _, step in logger.rows} == {1, 2, 3}

@@ -6,9 +6,11 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
+from components import registry
 from components.bodies import ANT, CHEETAH, HOPPER, QUADRUPED, WALKER
 from components.defects import THICK_ANT, THICK_CHEETAH, THICK_HOPPER, THICK_QUADRUPED, THICK_WALKER
-from intersad.defects import (
+from intersad.fleet import FleetEnv
+from intersad.spec_edits import (
     Defect,
     DefectError,
     actuator_gear,
@@ -22,7 +24,6 @@ from intersad.defects import (
     joint_damping,
     joint_stiffness,
 )
-from intersad.fleet import FleetEnv, make_fleet
 
 CHEETAH_CAPSULES = ["torso", "head", "bthigh", "bshin", "bfoot", "fthigh", "fshin", "ffoot"]
 
@@ -64,7 +65,7 @@ def test_thick_cheetah_settotalmass_kept():
 
 
 def test_defect_mass_option_overrides_fleet():
-    fleet = FleetEnv("cheetah", [None, Defect(THICK_CHEETAH, name="thick_14", mass="settotalmass")], mass="density")
+    fleet = FleetEnv(CHEETAH, [None, Defect(THICK_CHEETAH, name="thick_14", mass="settotalmass")], mass="density")
     assert fleet.models[0].body_mass.sum() == pytest.approx(21.18, abs=0.01)
     assert fleet.models[1].body_mass.sum() == pytest.approx(14.0)
 
@@ -146,7 +147,7 @@ def test_defects_compose_and_user_edits():
 def test_unknown_name_names_defect_systems_and_field(edit, field):
     message = rf"defect 'broken' on cheetah systems \[1\].*no \w+ named '{field}' \(field 'names'\)"
     with pytest.raises(DefectError, match=message):
-        FleetEnv("cheetah", [None, Defect(edit, name="broken")])
+        FleetEnv(CHEETAH, [None, Defect(edit, name="broken")])
 
 
 def test_size_signature_change_is_refused():
@@ -154,7 +155,7 @@ def test_size_signature_change_is_refused():
         spec.body("torso").add_geom(name="tail", type=mujoco.mjtGeom.mjGEOM_CAPSULE, size=[0.03, 0.1, 0])
 
     with pytest.raises(DefectError, match=r"defect 'tail'.*size signature.*ngeom 9 -> 10"):
-        make_fleet("cheetah", num_systems=4, anomaly_ratio=0.5, defect=Defect(add_tail, name="tail"))
+        registry.make_fleet("cheetah", num_systems=4, anomaly_ratio=0.5, defect=Defect(add_tail, name="tail"))
 
 
 def test_bad_edits_are_refused():
@@ -172,7 +173,7 @@ def test_bad_edits_are_refused():
 
 def test_tolerance_spreads_every_system_reproducibly():
     kwargs = dict(num_systems=20, anomaly_ratio=0.25, tolerance=0.01, seed=4)
-    fleet, again = make_fleet("cheetah", **kwargs), make_fleet("cheetah", **kwargs)
+    fleet, again = registry.make_fleet("cheetah", **kwargs), registry.make_fleet("cheetah", **kwargs)
     g = _geom(fleet.models[0], "bthigh")
     radii = np.array([m.geom_size[g, 0] for m in fleet.models])
     labels = fleet.labels.numpy()
@@ -181,7 +182,7 @@ def test_tolerance_spreads_every_system_reproducibly():
     assert np.unique(radii).size == 20
     np.testing.assert_array_equal(radii, [m.geom_size[g, 0] for m in again.models])
     # spread of the default defect's parameters
-    normal_fleet = make_fleet("cheetah", num_systems=5, anomaly_ratio=0.0, tolerance=0.01)
+    normal_fleet = registry.make_fleet("cheetah", num_systems=5, anomaly_ratio=0.0, tolerance=0.01)
     assert np.unique([m.geom_size[g, 0] for m in normal_fleet.models]).size == 5
 
 
@@ -209,9 +210,9 @@ def test_config_list_is_the_python_defect():
     assert as_defect(cfg.defect) == python
     named = defect_from_config(cfg.named)
     assert named == Defect(geom_density("torso", value=1500.0), name="worn", mass="settotalmass")
-    fleet = make_fleet("cheetah", num_systems=10, anomaly_ratio=0.2, defect=cfg.defect)
+    fleet = registry.make_fleet("cheetah", num_systems=10, anomaly_ratio=0.2, defect=cfg.defect)
     assert {d for d in fleet.systems if d is not None} == {python}
-    again = make_fleet("cheetah", num_systems=10, anomaly_ratio=0.2, defect=python)
+    again = registry.make_fleet("cheetah", num_systems=10, anomaly_ratio=0.2, defect=python)
     defective = fleet.labels.numpy().argmax()
     assert fleet.models[defective] is again.models[defective]  # one compiled model, cached by the defect's hash
 
@@ -221,7 +222,7 @@ def test_hydra_override_reaches_make_fleet():
 
     with initialize(config_path="../recipes/config/intersad_t", version_base=None):
         cfg = compose("config", overrides=["env.defect=[{kind:actuator,field:gear,names:[bthigh,fthigh],scale:0.8}]"])
-    fleet = make_fleet(**cfg.env, num_systems=10, anomaly_ratio=0.2)
+    fleet = registry.make_fleet(cfg.env, num_systems=10, anomaly_ratio=0.2)
     assert {d for d in fleet.systems if d is not None} == {Defect(actuator_gear(["bthigh", "fthigh"], scale=0.8))}
 
 
@@ -271,13 +272,12 @@ def test_unknown_element_is_refused_by_a_normal_fleet():
     bad = [_GOOD, {"kind": "joint", "field": "damping", "names": ["bknee"], "add": 1.0}]
     message = r"defect 'defect' on cheetah: entry 1: .*no joint named 'bknee' \(field 'names'\)"
     with pytest.raises(DefectError, match=message):
-        make_fleet("cheetah", num_systems=4, anomaly_ratio=0.0, defect=bad)
+        registry.make_fleet("cheetah", num_systems=4, anomaly_ratio=0.0, defect=bad)
 
 
 # ---------------------------------------------------------------------------- the unseen-defect set
 def test_unseen_defects_are_not_radius_changes_and_fit_their_body():
-    from components.bodies import BODIES
-    from components.defects import DEFECTS, UNSEEN_DEFECTS
+    from components.registry import BODIES, DEFECTS, UNSEEN_DEFECTS
 
     assert len(UNSEEN_DEFECTS) >= 6
     assert {"cheetah", "walker", "hopper"} <= {body for body, _ in UNSEEN_DEFECTS.values()}
@@ -288,14 +288,14 @@ def test_unseen_defects_are_not_radius_changes_and_fit_their_body():
         changed = [f for f in ("actuator_gear", "dof_damping", "jnt_stiffness", "body_mass", "geom_friction")
                    if not np.array_equal(getattr(normal, f), getattr(model, f))]
         assert changed, f"{name} changes nothing on {body}"
-        fleet = make_fleet(body, num_systems=10, anomaly_ratio=0.2, defect=name)  # env.defect=<name>
+        fleet = registry.make_fleet(body, num_systems=10, anomaly_ratio=0.2, defect=name)  # env.defect=<name>
         assert {d for d in fleet.systems if d is not None} == {defect}
 
 
 def test_unseen_defect_on_the_wrong_body_names_it():
     message = r"defect 'weak_right_leg_walker' on cheetah: entry 0: .*no actuator named 'right_hip'"
     with pytest.raises(DefectError, match=message):
-        make_fleet("cheetah", num_systems=10, anomaly_ratio=0.1, defect="weak_right_leg_walker")
+        registry.make_fleet("cheetah", num_systems=10, anomaly_ratio=0.1, defect="weak_right_leg_walker")
 
 
 def test_calibration_script_prints_its_json_last():
@@ -390,7 +390,7 @@ def _names(model, kind):
 def test_an_edit_changes_exactly_its_named_elements_parameter(data, body, edit, op):
     """Actuator gear, joint damping and stiffness: the named elements' parameter takes the edited value;
     nothing else in the compiled model changes but those elements' own compiled quantities."""
-    from components.bodies import BODIES
+    from components.registry import BODIES
 
     make, kind, field = edit
     model0 = BODIES[body].compile()
@@ -421,7 +421,7 @@ def test_an_edit_changes_exactly_its_named_elements_parameter(data, body, edit, 
 def test_a_geom_edit_changes_only_its_named_geoms_and_their_bodies_mass(data, body, edit):
     """A geom's edit moves mass and inertia through the whole tree, but only the named geoms' own
     rows change, and only the bodies that hold them change mass."""
-    from components.bodies import BODIES
+    from components.registry import BODIES
 
     make, op, numbers = edit
     model0 = BODIES[body].compile()

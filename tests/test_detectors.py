@@ -3,13 +3,18 @@
 import numpy as np
 import pytest
 import torch
+from sklearn.base import BaseEstimator
 from sklearn.ensemble import IsolationForest
+from sklearn.exceptions import NotFittedError
 from sklearn.neighbors import LocalOutlierFactor
 from tensordict import TensorDict
 
-from components.detectors import DETECTORS, LOF, SklearnDetector, fit_scores, make_detector
-from components.encoders import make_encoder
+from components import registry
+from components.detectors import LOF, OCSVM, IForest
+from components.encoders import LSTMSeq, make_encoder
+from components.registry import DETECTORS, build
 from intersad import keys
+from intersad.detectors import SklearnDetector, as_detector, fit_scores, seeded
 from intersad.features import features
 from intersad.metrics import average_precision, detection_metrics, precision_at_n, roc_auc, summarize
 
@@ -21,24 +26,58 @@ def planted(n=60, dim=5, seed=0):
     return X
 
 
+SHIPPED = ("iforest", "lof", "ocsvm")  # the rest of DETECTORS is PyOD's (the [pyod] extra)
+
+
 @pytest.mark.parametrize("name", sorted(DETECTORS))
 def test_each_detector_ranks_a_planted_outlier_first(name):
-    detector = make_detector(name)
+    if name not in SHIPPED:
+        pytest.importorskip("pyod")
+    detector = seeded(build("detector", name if name != "deepsvdd" else {"name": name, "epochs": 20}), 0)
     scores = fit_scores(detector, planted())
     assert scores.shape == (60,) and np.argmax(scores) == 17
     assert np.argmax(detector.decision_function(planted(seed=1))) == 17  # scores new rows too
 
 
+@pytest.mark.parametrize("name", SHIPPED)
+def test_shipped_detectors_keep_pyods_contract(name):
+    """threshold_ / labels_ / predict as PyOD's BaseDetector computes them; unfitted use refused."""
+    X = planted(n=200)
+    detector = build("detector", {"name": name, "contamination": 0.05})
+    with pytest.raises(NotFittedError):
+        detector.decision_function(X)
+    detector.fit(X)
+    scores = detector.decision_scores_
+    assert detector.threshold_ == np.percentile(scores, 95)
+    np.testing.assert_array_equal(detector.labels_, (scores > detector.threshold_).astype(int))
+    assert detector.labels_.sum() == 10 and detector.labels_[17] == 1
+    np.testing.assert_array_equal(detector.predict(X[:20]), (detector.decision_function(X[:20]) >
+                                                            detector.threshold_).astype(int))
+    with pytest.raises(ValueError, match="contamination=0.7"):
+        build("detector", {"name": name, "contamination": 0.7}).fit(X)
+
+
+def test_pyod_detectors_by_name_and_target_match_pyod_itself():
+    pyod = pytest.importorskip("pyod.models.ecod")
+    X = planted()
+    reference = pyod.ECOD().fit(X).decision_scores_
+    for value in ("ecod", {"_target_": "pyod.models.ecod.ECOD"}):
+        np.testing.assert_allclose(fit_scores(seeded(build("detector", value), 0), X), reference)
+    assert registry.label({"_target_": "pyod.models.ecod.ECOD"}) == "ECOD" == registry.label("ecod")
+
+
 def test_configuration_is_the_constructor():
-    detector = make_detector("iforest", n_estimators=10, random_state=3)
+    detector = build("detector", {"name": "iforest", "n_estimators": 10, "random_state": 3})
     assert detector.get_params()["n_estimators"] == 10
     a = fit_scores(detector, planted())
-    b = fit_scores(make_detector("iforest", n_estimators=10, random_state=3), planted())
+    b = fit_scores(build("detector", {"name": "iforest", "n_estimators": 10, "random_state": 3}), planted())
     np.testing.assert_array_equal(a, b)
+    np.testing.assert_array_equal(fit_scores(seeded(IForest(n_estimators=10), 3), planted()), a)  # seeded alike
     with pytest.raises(KeyError, match="iforest"):
-        make_detector("knn")
-    for name in DETECTORS:  # one seed for all; deterministic detectors ignore it
-        make_detector(name, random_state=0)
+        build("detector", "nearest")
+    assert "n_trees" in registry.rule("detector")({"name": "iforest", "n_trees": 5})  # refused, named
+    assert registry.rule("detector")({"_target_": "no.such.Detector"}).startswith("_target_ 'no.such.Detector'")
+    assert registry.rule("detector")("iforest") is None
 
 
 def test_lof_is_transductive():
@@ -49,12 +88,12 @@ def test_lof_is_transductive():
 
 def test_sklearn_and_pyod_detectors_drop_in():
     X = planted()
-    wrapped = make_detector(IsolationForest(random_state=0))
+    wrapped = as_detector(IsolationForest(random_state=0))
     assert isinstance(wrapped, SklearnDetector) and np.argmax(fit_scores(wrapped, X)) == 17
-    lof = make_detector(LocalOutlierFactor())  # novelty=False: training scores only
+    lof = as_detector(LocalOutlierFactor())  # novelty=False: training scores only
     assert np.argmax(fit_scores(lof, X)) == 17
 
-    class PyODStyle:  # what a pyod.models.* detector looks like
+    class PyODStyle(BaseEstimator):  # what a pyod.models.* detector looks like
         def fit(self, X, y=None):
             self.center_ = X.mean(0)
             self.decision_scores_ = self.decision_function(X)
@@ -64,14 +103,16 @@ def test_sklearn_and_pyod_detectors_drop_in():
             return np.linalg.norm(X - self.center_, axis=1)
 
     pyod_like = PyODStyle()
-    assert make_detector(pyod_like) is pyod_like and np.argmax(fit_scores(pyod_like, X)) == 17
+    assert as_detector(pyod_like) is pyod_like and np.argmax(fit_scores(seeded(pyod_like, 0), X)) == 17
+    with pytest.raises(TypeError, match="get_params"):
+        as_detector(object())
 
 
 def test_non_finite_features_are_refused():
     X = planted()
     X[3, 0] = np.nan
     with pytest.raises(ValueError, match="NaN"):
-        fit_scores(make_detector("ocsvm"), X)
+        fit_scores(OCSVM(), X)
 
 
 # ---------------------------------------------------------------------- features
@@ -104,7 +145,7 @@ def test_feature_kinds():
     with_final = features(td, "state", final_state=True)
     np.testing.assert_allclose(with_final[:, -OBS:], td[keys.NEXT, keys.OBS][:, -1].numpy(), rtol=1e-6)
     assert features(td, "reward").shape == (N, T)
-    encoder = make_encoder("lstm", OBS, ACT, hidden=8, embed_dim=5)
+    encoder = make_encoder(LSTMSeq, OBS, ACT, hidden=8, embed_dim=5)
     assert features(td, "embedding", encoder=encoder).shape == (N, T * 5)
     np.testing.assert_array_equal(features(td, "state", encoder=encoder), state)
     with pytest.raises(ValueError, match="encoder"):

@@ -4,7 +4,9 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from components.encoders import BODY_SIZES, ENCODERS, make_decoder, make_encoder
+from components import registry
+from components.encoders import BODY_SIZES, GRUSeq, LSTMSeq, MLPSeq, make_decoder, make_encoder
+from components.registry import ENCODERS, build
 from intersad import keys
 
 B, T, OBS, ACT = 6, 5, 4, 2
@@ -24,9 +26,9 @@ def batch(seed=0):
 
 @pytest.mark.parametrize("name", sorted(ENCODERS))
 def test_every_registered_model_encodes_and_decodes(name):
-    encoder = make_encoder(name, OBS, ACT, horizon=T, embed_dim=3, hidden=8)
-    decoder = make_decoder(name, OBS, ACT, horizon=T, embed_dim=3, hidden=8)
-    reward_decoder = make_decoder(name, OBS, ACT, target="reward", horizon=T, embed_dim=3, hidden=8)
+    encoder = make_encoder(ENCODERS[name], OBS, ACT, horizon=T, embed_dim=3, hidden=8)
+    decoder = make_decoder(ENCODERS[name], OBS, ACT, horizon=T, embed_dim=3, hidden=8)
+    reward_decoder = make_decoder(ENCODERS[name], OBS, ACT, target="reward", horizon=T, embed_dim=3, hidden=8)
     td = reward_decoder(decoder(encoder(batch())))
     assert td[keys.EMBEDDING].shape == (B, T, 3)
     assert td[keys.RECONSTRUCTION].shape == (B, T, OBS + ACT)
@@ -36,24 +38,28 @@ def test_every_registered_model_encodes_and_decodes(name):
 
 def test_paper_sizes_per_body_and_reward_width():
     for body, (H, d) in BODY_SIZES.items():
-        encoder = make_encoder("lstm", OBS, ACT, body=body)
+        encoder = make_encoder(LSTMSeq, OBS, ACT, body=body)
         assert encoder.module.seq.rnn.hidden_size == H
         assert encoder(batch())[keys.EMBEDDING].shape[-1] == d
-    assert make_decoder("lstm", OBS, ACT, target="reward").module.rnn.hidden_size == 256
-    assert make_encoder("lstm", OBS, ACT, body="walker", hidden=7).module.seq.rnn.hidden_size == 7
+    assert make_decoder(LSTMSeq, OBS, ACT, target="reward").module.rnn.hidden_size == 256
+    assert make_encoder(LSTMSeq, OBS, ACT, body="walker", hidden=7).module.seq.rnn.hidden_size == 7
 
 
 def test_unknown_names_are_refused_with_the_registry():
     with pytest.raises(KeyError, match="lstm"):
-        make_encoder("tcn", OBS, ACT)
+        build("encoder", "tcn", obs_dim=OBS, action_dim=ACT)
+    with pytest.raises(TypeError, match="LSTMSeq"):
+        make_encoder("lstm", OBS, ACT)  # the framework takes classes; names are the registry's
+    assert build("encoder", {"name": "mlp", "depth": 3}, obs_dim=OBS, action_dim=ACT, horizon=4) is not None
+    assert "deep" in registry.rule("encoder")({"name": "mlp", "deep": 3})
     with pytest.raises(KeyError, match="cheetah"):
-        make_encoder("lstm", OBS, ACT, body="octopus")
+        make_encoder(LSTMSeq, OBS, ACT, body="octopus")
     with pytest.raises(ValueError, match="horizon"):
-        make_encoder("mlp", OBS, ACT)
+        make_encoder(MLPSeq, OBS, ACT)
 
 
 def test_sequence_models_accept_any_leading_batch_shape():
-    encoder = make_encoder("lstm", OBS, ACT)
+    encoder = make_encoder(LSTMSeq, OBS, ACT)
     td = batch()
     full = encoder(td.clone())[keys.EMBEDDING]
     single = encoder(td[2].clone())[keys.EMBEDDING]  # one [T] trajectory, as stored in the buffer
@@ -61,7 +67,7 @@ def test_sequence_models_accept_any_leading_batch_shape():
 
 
 def test_normalizer_fits_observations_and_keeps_action_gradient():
-    encoder = make_encoder("lstm", OBS, ACT)
+    encoder = make_encoder(LSTMSeq, OBS, ACT)
     td = batch()
     before = encoder(td.clone())[keys.EMBEDDING]
     encoder.fit_normalizer(td)
@@ -79,7 +85,7 @@ def test_normalizer_fits_observations_and_keeps_action_gradient():
 
 
 def test_constant_observation_dims_stay_unscaled():
-    encoder = make_encoder("gru", OBS, ACT)
+    encoder = make_encoder(GRUSeq, OBS, ACT)
     td = batch()
     td[keys.OBS][..., 0] = 3.0
     encoder.fit_normalizer(td)
@@ -87,6 +93,6 @@ def test_constant_observation_dims_stay_unscaled():
 
 
 def test_authors_init_scale_option():
-    encoder = make_encoder("lstm", OBS, ACT, init_scale=1e-3)
+    encoder = make_encoder(LSTMSeq, OBS, ACT, init_scale=1e-3)
     assert encoder.module.seq.input_layer.weight.abs().max() <= 1e-3
     assert encoder.module.seq.output_layer.bias.abs().max() == 0

@@ -5,10 +5,10 @@ import pytest
 import torch
 from tensordict import TensorDict
 
-from components.detectors import DETECTORS
-from components.policies import OpenLoopSequence, SharedRandomSequence
+from components import registry
+from components.detectors import LOF, OCSVM, IForest
+from components.registry import DETECTORS, build
 from intersad import keys
-from intersad.defects import Defect, actuator_gear
 from intersad.evaluation import (
     Method,
     evaluate,
@@ -19,17 +19,19 @@ from intersad.evaluation import (
     tables,
     unstable_systems,
 )
-from intersad.fleet import make_fleet
+from intersad.probes import OpenLoopSequence, SharedRandomSequence
+from intersad.spec_edits import Defect, actuator_gear
 
 HORIZON, OBS_DIM, ACTION_DIM = 4, 17, 6
 # three times the motor strength: any probe that moves the body shows it
 STRONG_MOTORS = Defect(actuator_gear(["bthigh", "bshin", "bfoot", "fthigh", "fshin", "ffoot"], scale=3.0),
                        name="strong_motors")
+RS_DETECTORS = {"iForest": IForest(), "LOF": LOF(), "OCSVM": OCSVM()}
 
 
 def _test_fleet(defect=None, noise=0.05):
     def make(seed):
-        return make_fleet("cheetah", num_systems=40, anomaly_ratio=0.1, defect=defect, horizon=HORIZON,
+        return registry.make_fleet("cheetah", num_systems=40, anomaly_ratio=0.1, defect=defect, horizon=HORIZON,
                           obs_noise=noise, seed=seed)
 
     return make
@@ -47,9 +49,9 @@ def test_every_method_meets_the_same_initial_states_and_noise():
         return SharedRandomSequence(HORIZON, ACTION_DIM, seed=repeat)
 
     methods = [
-        Method("A", random_probe),
-        Method("A again", random_probe),
-        Method("still", OpenLoopSequence(torch.zeros(HORIZON, ACTION_DIM))),  # another probe altogether
+        Method("A", random_probe, IForest()),
+        Method("A again", random_probe, IForest()),
+        Method("still", OpenLoopSequence(torch.zeros(HORIZON, ACTION_DIM)), IForest()),  # another probe altogether
         Method("own probes", None, scorer=scorer),
     ]
     results = evaluate(methods, _test_fleet(), repeats=2, progress=False)
@@ -67,7 +69,7 @@ def test_every_method_meets_the_same_initial_states_and_noise():
 
 def test_a_blatant_defect_is_scored_higher_through_evaluate():
     """The whole path (probe, features, detector, scores, metrics): a defect every probe reveals has AUC > .9."""
-    methods = random_probing("RS", HORIZON, ACTION_DIM, "state")
+    methods = random_probing("RS", HORIZON, ACTION_DIM, "state", RS_DETECTORS)
     results = evaluate(methods, _test_fleet(STRONG_MOTORS, noise=0.01), repeats=2, progress=False)
     assert set(results) == {m.name for m in methods}
     for name, r in results.items():
@@ -82,7 +84,7 @@ def test_score_ranks_a_planted_outlier_first(detector):
     obs = torch.from_numpy(np.random.default_rng(0).normal(size=(50, HORIZON, 3))).float()
     obs[17] += 8.0
     td = TensorDict({keys.OBS: obs}, batch_size=[50, HORIZON])
-    x, scores = score(td, Method("m", None, detector=detector), seed=0)
+    x, scores = score(td, Method("m", None, detector=build("detector", detector)), seed=0)
     assert x.shape == (50, HORIZON * 3) and scores.shape == (50,)
     assert np.argmax(scores) == 17
 
@@ -90,8 +92,9 @@ def test_score_ranks_a_planted_outlier_first(detector):
 
 def test_trained_seeds_pool_into_one_row_and_tables_split_the_supplementary():
     probe = OpenLoopSequence(torch.zeros(HORIZON, ACTION_DIM))
-    methods = [Method("T", probe, seed=0), Method("T", probe, seed=3), Method("plain", probe)]
-    methods += random_probing("RS", HORIZON, ACTION_DIM, "state")
+    methods = [Method("T", probe, IForest(), seed=0), Method("T", probe, IForest(), seed=3),
+               Method("plain", probe, IForest())]
+    methods += random_probing("RS", HORIZON, ACTION_DIM, "state", RS_DETECTORS)
     assert [m.key for m in methods[:3]] == ["T [seed 0]", "T [seed 3]", "plain"]
     results = evaluate(methods, _test_fleet(), repeats=2, progress=False)
     pooled = results["T"]
@@ -115,7 +118,7 @@ def test_evaluate_defaults_to_five_fleets_from_seed_0_and_refuses_no_repeats():
         seen.append(seed)
         return _test_fleet()(seed)
 
-    evaluate([Method("still", OpenLoopSequence(torch.zeros(HORIZON, ACTION_DIM)))], make, progress=False)
+    evaluate([Method("still", OpenLoopSequence(torch.zeros(HORIZON, ACTION_DIM)), IForest())], make, progress=False)
     assert seen == [0, 1, 2, 3, 4]
     with pytest.raises(ValueError, match="repeats must be >= 1"):
         evaluate([], make, repeats=0, progress=False)
@@ -144,14 +147,15 @@ def test_unstable_systems_is_one_flag_per_system():
 
 def test_a_one_step_probe_is_a_valid_protocol():
     def make(seed):
-        return make_fleet("cheetah", num_systems=30, anomaly_ratio=0.2, defect=STRONG_MOTORS, horizon=1, seed=seed)
+        return registry.make_fleet("cheetah", num_systems=30, anomaly_ratio=0.2, defect=STRONG_MOTORS, horizon=1,
+                                   seed=seed)
 
-    methods = [Method("one step", OpenLoopSequence(torch.ones(1, ACTION_DIM)), "iforest", "state")]
+    methods = [Method("one step", OpenLoopSequence(torch.ones(1, ACTION_DIM)), IForest(), "state")]
     r = evaluate(methods, make, repeats=1, progress=False)["one step"]
     assert r["labels"].sum() == 6 and r["unstable"] == [[]]
     assert r["features"].shape == (30, OBS_DIM)  # one observed state per step
 
 
 def test_evaluation_shows_a_progress_bar_by_default(capsys):
-    evaluate([Method("still", OpenLoopSequence(torch.zeros(HORIZON, ACTION_DIM)))], _test_fleet(), repeats=1)
+    evaluate([Method("still", OpenLoopSequence(torch.zeros(HORIZON, ACTION_DIM)), IForest())], _test_fleet(), repeats=1)
     assert "evaluate" in capsys.readouterr().err

@@ -13,12 +13,14 @@ from torchrl.collectors import Collector, MultiSyncCollector
 from torchrl.data import Categorical
 from torchrl.envs.utils import check_env_specs
 
-from components.bodies import BODIES
+from components import registry
+from components.bodies import CHEETAH
 from components.defects import THICK_CHEETAH
+from components.registry import BODIES
 from intersad import keys
 from intersad.anomalies import RewardBias, choose_anomalous
-from intersad.defects import Defect, DefectError, actuator_gear, geom_radius
 from intersad.fleet import FleetEnv, make_fleet
+from intersad.spec_edits import Defect, DefectError, actuator_gear, geom_radius
 from intersad.systems import SystemsEnv
 
 
@@ -47,7 +49,7 @@ def _probe(fleet, actions):
 @pytest.mark.parametrize("body", sorted(BODIES))
 def test_fast_equals_reference(body):
     kwargs = dict(num_systems=6, anomaly_ratio=0.5, num_probe=4, horizon=4, seed=2)
-    fast, reference = make_fleet(body, **kwargs), make_fleet(body, backend="reference", **kwargs)
+    fast, reference = registry.make_fleet(body, **kwargs), registry.make_fleet(body, backend="reference", **kwargs)
     actions = _random_actions(fast, 8)
     obs_f, rew_f, idx_f = _probe(fast, actions)
     obs_r, rew_r, idx_r = _probe(reference, actions)
@@ -62,7 +64,8 @@ def test_fast_equals_reference(body):
 
 def test_fast_equals_reference_dm_control_reset_and_other_control_step():
     kwargs = dict(num_systems=3, anomaly_ratio=0.34, reset="dm_control", control_timestep=0.03, horizon=3, seed=5)
-    fast, reference = make_fleet("cheetah", **kwargs), make_fleet("cheetah", backend="reference", **kwargs)
+    fast = registry.make_fleet("cheetah", **kwargs)
+    reference = registry.make_fleet("cheetah", backend="reference", **kwargs)
     assert fast.n_sub_steps == 3 and fast.control_timestep == pytest.approx(0.03)
     actions = _random_actions(fast, 3)
     obs_f, rew_f, _ = _probe(fast, actions)
@@ -73,16 +76,16 @@ def test_fast_equals_reference_dm_control_reset_and_other_control_step():
 
 @pytest.mark.parametrize("backend", ["fast", "reference"])
 def test_check_env_specs(backend):
-    check_env_specs(make_fleet("walker", num_systems=4, num_probe=3, obs_noise=0.05, backend=backend))
+    check_env_specs(registry.make_fleet("walker", num_systems=4, num_probe=3, obs_noise=0.05, backend=backend))
 
 
 def test_labels_count_and_seeded_placement():
-    fleet = make_fleet("cheetah", num_systems=1000, anomaly_ratio=0.1, seed=3)
+    fleet = registry.make_fleet("cheetah", num_systems=1000, anomaly_ratio=0.1, seed=3)
     labels = fleet.labels
     assert labels.sum() == 100 and not labels[:100].all()
-    assert torch.equal(labels, make_fleet("cheetah", num_systems=1000, seed=3).labels)
-    assert not torch.equal(labels, make_fleet("cheetah", num_systems=1000, seed=4).labels)
-    assert make_fleet("cheetah", num_systems=15, anomaly_ratio=0.1).labels.sum() == 2  # 1.5, half up
+    assert torch.equal(labels, registry.make_fleet("cheetah", num_systems=1000, seed=3).labels)
+    assert not torch.equal(labels, registry.make_fleet("cheetah", num_systems=1000, seed=4).labels)
+    assert registry.make_fleet("cheetah", num_systems=15, anomaly_ratio=0.1).labels.sum() == 2  # 1.5, half up
     assert len({id(m) for m in fleet.models}) == 2  # one compiled model per distinct variant
     td = fleet.reset()
     assert torch.equal(td[keys.LABEL], labels[td[keys.SYSTEM_INDEX]])
@@ -90,7 +93,7 @@ def test_labels_count_and_seeded_placement():
 
 def test_seeding_reproducible_and_rng_state_replays():
     kwargs = dict(num_systems=10, num_probe=4, horizon=3, obs_noise=0.05)
-    a, b, c = (make_fleet("hopper", seed=s, **kwargs) for s in (1, 1, 2))
+    a, b, c = (registry.make_fleet("hopper", seed=s, **kwargs) for s in (1, 1, 2))
     actions = _random_actions(a, 6)
     run_a, run_b, run_c = _probe(a, actions), _probe(b, actions), _probe(c, actions)
     for x, y in zip(run_a, run_b):
@@ -107,7 +110,7 @@ def test_seeding_reproducible_and_rng_state_replays():
 
 def _first_states(body, seed, **kwargs):
     """Physics states and observations right after the first reset of a fresh fleet."""
-    fleet = make_fleet(body, seed=seed, **kwargs)
+    fleet = registry.make_fleet(body, seed=seed, **kwargs)
     td = fleet.reset()
     return fleet, fleet.physics_state(), td[keys.OBS]
 
@@ -135,7 +138,7 @@ def test_initial_states_and_noise_are_drawn_per_system_from_the_seed(body, num_s
     _, moved, _ = _first_states(body, seed + other, **kwargs)
     assert (moved[:, fleet.layout.qpos][:, adr] != state[:, fleet.layout.qpos][:, adr]).all()
     # observation noise: on the reset observation and on a step's, a value of its own per system and coordinate
-    noisy = make_fleet(body, seed=seed, obs_noise=0.1, **kwargs)
+    noisy = registry.make_fleet(body, seed=seed, obs_noise=0.1, **kwargs)
     noises = [noisy.reset()[keys.OBS] - obs]
     action = torch.zeros(noisy.action_spec.shape)
     fleet.set_seed(seed), noisy.set_seed(seed)  # the same systems from the same states, with and without noise
@@ -151,7 +154,7 @@ def test_observation_noise_is_gaussian_per_system_coordinate_and_step():
     """sigma * N(0, 1), independent across systems, coordinates and steps, reset observations included."""
     sigma, n = 0.05, 300
     kwargs = dict(num_systems=n, anomaly_ratio=0.0, horizon=3, seed=1)
-    noisy, clean = make_fleet("cheetah", obs_noise=sigma, **kwargs), make_fleet("cheetah", **kwargs)
+    noisy, clean = registry.make_fleet("cheetah", obs_noise=sigma, **kwargs), registry.make_fleet("cheetah", **kwargs)
     actions = _random_actions(clean, 3)
     z = (_probe(noisy, actions)[0] - _probe(clean, actions)[0]) / sigma  # [reset + 3 steps, N, 17]
     assert z.shape == (4, n, 17)
@@ -170,7 +173,7 @@ def test_observation_noise_is_gaussian_per_system_coordinate_and_step():
     assert stats.kstest(z.flatten().numpy(), "norm").pvalue > 1e-3
 
 def test_collector_gives_b_by_t_batches():
-    fleet = make_fleet("cheetah", num_systems=8, num_probe=4, horizon=5, seed=0)
+    fleet = registry.make_fleet("cheetah", num_systems=8, num_probe=4, horizon=5, seed=0)
     collector = Collector(fleet, policy=None, frames_per_batch=20, total_frames=40)
     batches = list(collector)
     collector.shutdown()
@@ -184,7 +187,8 @@ def test_collector_gives_b_by_t_batches():
 
 
 def test_multisync_collector_over_shards():
-    fleet = make_fleet("cheetah", num_systems=8, anomaly_ratio=0.25, horizon=4, tolerance=0.01, seed=0, nthread=1)
+    fleet = registry.make_fleet("cheetah", num_systems=8, anomaly_ratio=0.25, horizon=4, tolerance=0.01, seed=0,
+                                nthread=1)
     factories = fleet.shard_factories(2)
     shards = [pickle.loads(pickle.dumps(f))() for f in factories]  # workers may be spawned
     assert [s.system_ids.tolist() for s in shards] == [[0, 1, 2, 3], [4, 5, 6, 7]]
@@ -203,7 +207,7 @@ def test_multisync_collector_over_shards():
 
 
 def test_bad_input_is_refused():
-    fleet = make_fleet("cheetah", num_systems=4, num_probe=2, seed=0)
+    fleet = registry.make_fleet("cheetah", num_systems=4, num_probe=2, seed=0)
     td = fleet.reset()
     bad = torch.zeros(2, 6)
     bad[1, 3] = float("nan")
@@ -215,21 +219,23 @@ def test_bad_input_is_refused():
     with pytest.raises(ValueError, match=r"action has shape \(2, 5\), expected \(2, 6\)"):
         fleet.step(td)
     with pytest.raises(ValueError, match="unknown body 'octopus'.*field 'body'"):
-        make_fleet("octopus")
+        registry.make_fleet("octopus")
+    with pytest.raises(TypeError, match="body='cheetah': expected a Body"):  # the framework takes objects only
+        make_fleet("cheetah")
     with pytest.raises(ValueError, match="unknown defect 'wobbly'.*field 'defect'"):
-        make_fleet("cheetah", defect="wobbly")
+        registry.make_fleet("cheetah", defect="wobbly")
     with pytest.raises(ValueError, match=r"control_timestep=0.015.*integer multiple"):
-        make_fleet("cheetah", num_systems=2, control_timestep=0.015)
+        registry.make_fleet("cheetah", num_systems=2, control_timestep=0.015)
     for kwargs in (dict(reset="gym"), dict(backend="gpu"), dict(mass="heavy"), dict(tolerance=-0.1)):
         with pytest.raises(ValueError, match=next(iter(kwargs))):
-            make_fleet("cheetah", num_systems=2, **kwargs)
+            registry.make_fleet("cheetah", num_systems=2, **kwargs)
 
 
 @pytest.mark.parametrize("backend", ["fast", "reference"])
 def test_unstable_system_is_frozen_and_flagged_while_the_rest_goes_on(backend):
     rocket = Defect(actuator_gear(["bthigh", "bshin"], value=1e12), name="rocket")
-    fleet = FleetEnv("cheetah", [None, rocket, None], backend=backend, seed=0)
-    healthy = FleetEnv("cheetah", [None, None, None], backend=backend, seed=0)
+    fleet = FleetEnv(CHEETAH, [None, rocket, None], backend=backend, seed=0)
+    healthy = FleetEnv(CHEETAH, [None, None, None], backend=backend, seed=0)
     actions = torch.full((4, 3, 6), 0.5)
     td, ref = fleet.reset(), healthy.reset()
     frozen = []
@@ -267,7 +273,7 @@ def test_fast_backend_does_not_depend_on_thread_count():
     kwargs = dict(num_systems=12, anomaly_ratio=0.25, num_probe=6, horizon=3, seed=4)
     states = []
     for nthread in (1, 3):
-        fleet = make_fleet("hopper", nthread=nthread, **kwargs)
+        fleet = registry.make_fleet("hopper", nthread=nthread, **kwargs)
         _probe(fleet, _random_actions(fleet, 7))
         states.append(fleet.physics_state())
     np.testing.assert_array_equal(states[0], states[1])
@@ -358,7 +364,7 @@ def test_reward_anomaly_must_flag_each_system_and_joins_the_labels():
 
 
 def test_done_specs_are_binary_flags_and_the_env_is_batch_locked():
-    fleet = make_fleet("cheetah", num_systems=3, num_probe=2, seed=0)
+    fleet = registry.make_fleet("cheetah", num_systems=3, num_probe=2, seed=0)
     for key in (keys.DONE, keys.TERMINATED, keys.TRUNCATED):
         assert fleet.full_done_spec[key] == Categorical(2, shape=(2, 1), dtype=torch.bool)
     assert fleet.batch_locked
@@ -375,7 +381,7 @@ def _partial_reset(fleet, td, mask):
 
 def test_partial_reset_restarts_only_the_masked_slots():
     # every system probed: a masked slot restarts its own system in place, the others go on untouched
-    fleet = make_fleet("cheetah", num_systems=4, seed=0)
+    fleet = registry.make_fleet("cheetah", num_systems=4, seed=0)
     td = fleet.reset()
     for _ in range(2):
         td = fleet.step(td.set(keys.ACTION, torch.full((4, 6), 0.3)))["next"]
@@ -388,7 +394,7 @@ def test_partial_reset_restarts_only_the_masked_slots():
     td = fleet.step(td.set(keys.ACTION, torch.full((4, 6), 0.3)))["next"]
     assert td[keys.STEP_COUNT].squeeze(-1).tolist() == [1, 3, 3, 1]
     # B < N: masked slots draw systems no other slot holds; the unmasked ones keep theirs
-    fleet = make_fleet("cheetah", num_systems=5, num_probe=4, seed=1)
+    fleet = registry.make_fleet("cheetah", num_systems=5, num_probe=4, seed=1)
     td = fleet.reset()
     index = fleet.system_index
     g = torch.Generator().manual_seed(0)
@@ -405,7 +411,7 @@ def test_noise_free_fleet_observes_the_clean_state_and_its_steps_draw_nothing():
     """obs_noise=0: the observation is the state itself, and which systems a reset draws depends on the
     seed and the resets before it, not on how many steps ran in between."""
     kwargs = dict(num_systems=6, num_probe=2, horizon=3, seed=2)
-    a, b = make_fleet("cheetah", **kwargs), make_fleet("cheetah", **kwargs)
+    a, b = registry.make_fleet("cheetah", **kwargs), registry.make_fleet("cheetah", **kwargs)
     drawn_a, drawn_b = [], []
     for steps in (0, 2, 3, 1):
         drawn_a.append(a.reset()[keys.SYSTEM_INDEX].tolist())
@@ -421,13 +427,13 @@ def test_noise_free_fleet_observes_the_clean_state_and_its_steps_draw_nothing():
 
 # ---------------------------------------------------------------------------- FleetEnv construction
 def test_fleet_defaults_are_the_documented_ones():
-    fleet = FleetEnv("cheetah", [None, None, None])
-    explicit = FleetEnv("cheetah", [None, None, None], horizon=10, obs_noise=0.0, seed=0, num_probe=3)
+    fleet = FleetEnv(CHEETAH, [None, None, None])
+    explicit = FleetEnv(CHEETAH, [None, None, None], horizon=10, obs_noise=0.0, seed=0, num_probe=3)
     assert fleet.horizon == 10 and fleet.obs_noise == 0.0 and fleet.num_probe == 3
     fleet.reset(), explicit.reset()
     np.testing.assert_array_equal(fleet.physics_state(), explicit.physics_state())
     # seed=None seeds deterministically, as 0
-    none = FleetEnv("cheetah", [None, None, None], seed=None)
+    none = FleetEnv(CHEETAH, [None, None, None], seed=None)
     none.reset()
     np.testing.assert_array_equal(none.physics_state(), explicit.physics_state())
     # the action spec's bounds are the actuators' ctrlrange
@@ -437,7 +443,7 @@ def test_fleet_defaults_are_the_documented_ones():
 
 
 def test_make_fleet_defaults_are_the_documented_ones():
-    fleet = make_fleet("cheetah", nthread=1)
+    fleet = registry.make_fleet("cheetah", nthread=1)
     assert fleet.num_systems == 1000 and fleet.num_probe == 1000 and fleet.horizon == 10
     assert fleet.obs_noise == 0.0 and fleet.backend == "fast" and fleet.reset_mode == "paper"
     assert torch.equal(fleet.labels, choose_anomalous(1000, 0.1, 0))  # seed 0
@@ -446,7 +452,7 @@ def test_make_fleet_defaults_are_the_documented_ones():
 def test_seed_none_fleet_with_probing_and_tolerance_replays_seed_zero():
     kwargs = dict(num_probe=2, obs_noise=0.1, tolerance=0.05, horizon=2)
     systems = [None, THICK_CHEETAH, None, None]
-    none, zero = FleetEnv("cheetah", systems, seed=None, **kwargs), FleetEnv("cheetah", systems, seed=0, **kwargs)
+    none, zero = FleetEnv(CHEETAH, systems, seed=None, **kwargs), FleetEnv(CHEETAH, systems, seed=0, **kwargs)
     for a, b in zip(none.models, zero.models):
         np.testing.assert_array_equal(a.geom_size, b.geom_size)
     for _ in range(3):
@@ -457,7 +463,7 @@ def test_seed_none_fleet_with_probing_and_tolerance_replays_seed_zero():
 
 @pytest.mark.parametrize("backend", ["fast", "reference"])
 def test_single_system_fleet(backend):
-    fleet = FleetEnv("cheetah", [THICK_CHEETAH], backend=backend, horizon=3, seed=0)
+    fleet = FleetEnv(CHEETAH, [THICK_CHEETAH], backend=backend, horizon=3, seed=0)
     rollout = fleet.rollout(3)
     assert rollout.shape == (1, 3) and rollout["next", keys.TRUNCATED][:, -1].all()
     assert fleet.labels.tolist() == [True] and torch.isfinite(rollout["next", keys.OBS]).all()
@@ -467,9 +473,9 @@ def test_tolerance_spreads_the_fleets_defect_parameters_per_system():
     radius = 0.05  # thick_cheetah's capsules
     geoms = ["torso", "head", "bthigh", "bshin", "bfoot", "fthigh", "fshin", "ffoot"]
     systems = [None, THICK_CHEETAH, None, THICK_CHEETAH]
-    fleet = FleetEnv("cheetah", systems, tolerance=0.05, seed=3)  # tolerance_of: the fleet's defect
+    fleet = FleetEnv(CHEETAH, systems, tolerance=0.05, seed=3)  # tolerance_of: the fleet's defect
     ids = [mujoco.mj_name2id(fleet.models[0], mujoco.mjtObj.mjOBJ_GEOM, g) for g in geoms]
-    nominal = FleetEnv("cheetah", [None]).models[0]
+    nominal = FleetEnv(CHEETAH, [None]).models[0]
     radii = np.stack([m.geom_size[ids, 0] for m in fleet.models])  # [system, geom]
     assert np.unique(radii).size == radii.size  # each system and part its own draw
     for row, d in zip(radii, systems):
@@ -480,19 +486,19 @@ def test_tolerance_spreads_the_fleets_defect_parameters_per_system():
         np.testing.assert_array_equal(m.geom_size[others], nominal.geom_size[others])
         np.testing.assert_array_equal(m.geom_friction, nominal.geom_friction)
     # the spread is seeded by tolerance_seed, which defaults to seed
-    again = FleetEnv("cheetah", systems, tolerance=0.05, seed=8, tolerance_seed=3)
+    again = FleetEnv(CHEETAH, systems, tolerance=0.05, seed=8, tolerance_seed=3)
     for a, b in zip(fleet.models, again.models):
         np.testing.assert_array_equal(a.geom_size, b.geom_size)
     # the extremes of [0, 1)
-    assert FleetEnv("cheetah", systems[:2], tolerance=0.99, seed=0).num_systems == 2
+    assert FleetEnv(CHEETAH, systems[:2], tolerance=0.99, seed=0).num_systems == 2
     with pytest.raises(ValueError, match="tolerance"):
-        FleetEnv("cheetah", systems[:2], tolerance=1.0)
+        FleetEnv(CHEETAH, systems[:2], tolerance=1.0)
     with pytest.raises(ValueError, match="tolerance_of"):
-        FleetEnv("cheetah", [None, None], tolerance=0.05)
+        FleetEnv(CHEETAH, [None, None], tolerance=0.05)
 
 
 def test_identical_systems_share_one_compiled_model_across_fleets():
-    a, b = FleetEnv("cheetah", [None, THICK_CHEETAH]), FleetEnv("cheetah", [THICK_CHEETAH, None, THICK_CHEETAH])
+    a, b = FleetEnv(CHEETAH, [None, THICK_CHEETAH]), FleetEnv(CHEETAH, [THICK_CHEETAH, None, THICK_CHEETAH])
     assert a.models[0] is b.models[1] and a.models[1] is b.models[0] is b.models[2]
 
 
@@ -500,18 +506,18 @@ def test_a_bad_defect_is_refused_when_the_fleet_is_built():
     bad = Defect(geom_radius(["wing"], value=0.1), name="winged")
     # by make_fleet even when no system carries it
     with pytest.raises(DefectError, match="winged.*cheetah"):
-        make_fleet("cheetah", num_systems=4, anomaly_ratio=0.0, defect=bad)
+        registry.make_fleet("cheetah", num_systems=4, anomaly_ratio=0.0, defect=bad)
     # the systems that carry it are named, at most ten of them
     with pytest.raises(DefectError, match=r"winged' on cheetah systems \[0, 1, 2, 3, 4, 5, 6, 7, 8, 9\]:"):
-        FleetEnv("cheetah", [bad] * 12)
+        FleetEnv(CHEETAH, [bad] * 12)
     # a bad setting is the setting's fault, not the (good) defect's
     with pytest.raises(ValueError, match="^mass='heavy'") as raised:
-        make_fleet("cheetah", num_systems=2, mass="heavy")
+        registry.make_fleet("cheetah", num_systems=2, mass="heavy")
     assert not isinstance(raised.value, DefectError)
 
 
 def test_dm_control_resets_draw_a_fresh_start_every_time():
-    fleet = FleetEnv("cheetah", [None], reset="dm_control", seed=0)
+    fleet = FleetEnv(CHEETAH, [None], reset="dm_control", seed=0)
     starts = []
     for _ in range(30):
         fleet.reset()
@@ -525,7 +531,7 @@ def _shard(factory):
 
 
 def test_shard_factories_split_the_fleet_as_documented():
-    fleet = make_fleet("cheetah", num_systems=5, anomaly_ratio=0.4, seed=3, nthread=1)
+    fleet = registry.make_fleet("cheetah", num_systems=5, anomaly_ratio=0.4, seed=3, nthread=1)
     # k in [1, N]: one shard is the whole fleet, N shards one system each
     (whole,) = [_shard(f) for f in fleet.shard_factories(1)]
     assert whole.system_ids.tolist() == [0, 1, 2, 3, 4] and torch.equal(whole.labels, fleet.labels)
@@ -541,17 +547,17 @@ def test_shard_factories_split_the_fleet_as_documented():
     assert [_shard(f).num_probe for f in fleet.shard_factories(2, num_probe=1)] == [1, 1]
     # shard i is seeded with seed + 1 + i
     for i, shard in enumerate(shards):
-        alone = FleetEnv("cheetah", shard.systems, system_ids=shard.system_ids.tolist(), seed=3 + 1 + i)
+        alone = FleetEnv(CHEETAH, shard.systems, system_ids=shard.system_ids.tolist(), seed=3 + 1 + i)
         shard.reset(), alone.reset()
         np.testing.assert_array_equal(shard.physics_state(), alone.physics_state())
-    unseeded = FleetEnv("cheetah", [None, None], seed=None)
+    unseeded = FleetEnv(CHEETAH, [None, None], seed=None)
     assert [_shard(f).system_ids.tolist() for f in unseeded.shard_factories(2)] == [[0], [1]]
 
 
 def test_shard_factories_split_the_probing_slots():
-    fleet = make_fleet("cheetah", num_systems=8, num_probe=4, seed=0, nthread=1)
+    fleet = registry.make_fleet("cheetah", num_systems=8, num_probe=4, seed=0, nthread=1)
     assert [_shard(f).num_probe for f in fleet.shard_factories(2)] == [2, 2]  # B // k
     assert [_shard(f).num_probe for f in fleet.shard_factories(2, num_probe=1)] == [1, 1]
     assert [_shard(f).num_probe for f in fleet.shard_factories(4)] == [1, 1, 1, 1]
     with pytest.raises(ValueError, match="smaller than k"):
-        make_fleet("cheetah", num_systems=6, num_probe=1, seed=0).shard_factories(2)
+        registry.make_fleet("cheetah", num_systems=6, num_probe=1, seed=0).shard_factories(2)

@@ -5,10 +5,12 @@ import torch
 from tensordict import TensorDict
 from tensordict.nn import TensorDictModule, TensorDictSequential
 
-from components.encoders import ENCODERS, make_decoder, make_encoder
-from components.policies import PerSystemRandom, SharedRandomSequence, make_policy
+from components.encoders import GRUSeq, LSTMSeq, make_decoder, make_encoder
+from components.policies import make_policy
+from components.registry import ENCODERS
 from intersad import keys
 from intersad.losses import ReconstructionLoss, RewardPredictionLoss, SENLoss
+from intersad.probes import PerSystemRandom, SharedRandomSequence
 from intersad.systems import SystemsEnv
 
 B, T, OBS, ACT = 8, 5, 3, 2
@@ -82,7 +84,7 @@ def test_random_probes_in_a_fleet_rollout():
 # ---------------------------------------------------------------------- SEN
 @pytest.mark.parametrize("form", ["norm", "variance", "relative"])
 def test_sen_gradient_reaches_only_the_policy(form):
-    policy, encoder = small_policy(), make_encoder("lstm", OBS, ACT, hidden=8, embed_dim=4)
+    policy, encoder = small_policy(), make_encoder(LSTMSeq, OBS, ACT, hidden=8, embed_dim=4)
     td = collected()
     obs = td[keys.OBS].clone().requires_grad_(True)  # a state that *could* carry gradient
     td[keys.OBS] = obs
@@ -95,7 +97,7 @@ def test_sen_gradient_reaches_only_the_policy(form):
 
 
 def test_sen_forms_match_their_definitions():
-    policy, encoder = small_policy(), make_encoder("gru", OBS, ACT, hidden=8, embed_dim=4)
+    policy, encoder = small_policy(), make_encoder(GRUSeq, OBS, ACT, hidden=8, embed_dim=4)
     td = collected()
     u = encoder(policy(td.select(keys.OBS)))[keys.EMBEDDING].detach().reshape(B, -1)
     deviation = u - u.mean(0)
@@ -110,14 +112,14 @@ def test_sen_forms_match_their_definitions():
 
 
 def test_sen_relative_eps_must_be_positive():
-    policy, encoder = small_policy(), make_encoder("gru", OBS, ACT, hidden=8, embed_dim=4)
+    policy, encoder = small_policy(), make_encoder(GRUSeq, OBS, ACT, hidden=8, embed_dim=4)
     with pytest.raises(ValueError, match="relative_eps"):
         SENLoss(policy, encoder, form="relative", relative_eps=0.0)
 
 
 @pytest.mark.parametrize("form", ["norm", "variance"])
 def test_sen_decreases_on_a_toy_problem(form):
-    policy, encoder = small_policy(1), make_encoder("lstm", OBS, ACT, hidden=8, embed_dim=4)
+    policy, encoder = small_policy(1), make_encoder(LSTMSeq, OBS, ACT, hidden=8, embed_dim=4)
     loss = SENLoss(policy, encoder, form=form)
     optim = torch.optim.Adam(policy.parameters(), lr=1e-2)
     encoder_before = [p.clone() for p in encoder.parameters()]
@@ -135,8 +137,8 @@ def test_sen_decreases_on_a_toy_problem(form):
 
 def test_sen_on_the_predicted_reward():
     policy = small_policy()
-    encoder = make_encoder("lstm", OBS, ACT, hidden=8, embed_dim=4)
-    reward_decoder = make_decoder("lstm", OBS, ACT, target="reward", hidden=8, embed_dim=4)
+    encoder = make_encoder(LSTMSeq, OBS, ACT, hidden=8, embed_dim=4)
+    reward_decoder = make_decoder(LSTMSeq, OBS, ACT, target="reward", hidden=8, embed_dim=4)
     embedder = TensorDictSequential(encoder, reward_decoder)
     loss = SENLoss(policy, embedder, embedding_key=keys.REWARD_PRED)
     loss(collected())[keys.LOSS_SEN].backward()
@@ -145,7 +147,7 @@ def test_sen_on_the_predicted_reward():
 
 
 def test_sen_sees_the_fitted_normalizer():
-    policy, encoder = small_policy(), make_encoder("lstm", OBS, ACT, hidden=8, embed_dim=4)
+    policy, encoder = small_policy(), make_encoder(LSTMSeq, OBS, ACT, hidden=8, embed_dim=4)
     loss, td = SENLoss(policy, encoder), collected()
     before = loss(td)[keys.LOSS_SEN].item()
     td_scaled = td.clone()
@@ -156,8 +158,8 @@ def test_sen_sees_the_fitted_normalizer():
 
 # ---------------------------------------------------------------------- encoder-decoder losses
 def test_reconstruction_loss_trains():
-    encoder = make_encoder("lstm", OBS, ACT, hidden=16, embed_dim=6)
-    decoder = make_decoder("lstm", OBS, ACT, hidden=16, embed_dim=6)
+    encoder = make_encoder(LSTMSeq, OBS, ACT, hidden=16, embed_dim=6)
+    decoder = make_decoder(LSTMSeq, OBS, ACT, hidden=16, embed_dim=6)
     loss = ReconstructionLoss(encoder, decoder)
     assert set(loss.in_keys) == {keys.OBS, keys.ACTION}
     optim = torch.optim.Adam([*encoder.parameters(), *decoder.parameters()], lr=1e-2)
@@ -173,8 +175,8 @@ def test_reconstruction_loss_trains():
 
 
 def test_normalized_reconstruction_weights_observations_by_their_scale():
-    encoder = make_encoder("lstm", OBS, ACT, hidden=8, embed_dim=4)
-    decoder = make_decoder("lstm", OBS, ACT, hidden=8, embed_dim=4)
+    encoder = make_encoder(LSTMSeq, OBS, ACT, hidden=8, embed_dim=4)
+    decoder = make_decoder(LSTMSeq, OBS, ACT, hidden=8, embed_dim=4)
     td = collected()
     raw = ReconstructionLoss(encoder, decoder)(td)[keys.LOSS_RECONSTRUCTION]
     normalized = ReconstructionLoss(encoder, decoder, normalized=True)
@@ -186,8 +188,8 @@ def test_normalized_reconstruction_weights_observations_by_their_scale():
 
 
 def test_reward_prediction_loss_trains():
-    encoder = make_encoder("gru", OBS, ACT, hidden=16, embed_dim=6)
-    decoder = make_decoder("gru", OBS, ACT, target="reward", hidden=16, embed_dim=6)
+    encoder = make_encoder(GRUSeq, OBS, ACT, hidden=16, embed_dim=6)
+    decoder = make_decoder(GRUSeq, OBS, ACT, target="reward", hidden=16, embed_dim=6)
     loss = RewardPredictionLoss(encoder, decoder)
     assert (keys.NEXT, keys.REWARD) in loss.in_keys
     optim = torch.optim.Adam([*encoder.parameters(), *decoder.parameters()], lr=1e-2)
@@ -203,8 +205,8 @@ def test_reward_prediction_loss_trains():
 
 @pytest.mark.parametrize("name", sorted(ENCODERS))
 def test_swapping_the_encoder_is_one_argument(name):
-    encoder = make_encoder(name, OBS, ACT, horizon=T, hidden=8, embed_dim=4)
-    decoder = make_decoder(name, OBS, ACT, horizon=T, hidden=8, embed_dim=4)
+    encoder = make_encoder(ENCODERS[name], OBS, ACT, horizon=T, hidden=8, embed_dim=4)
+    decoder = make_decoder(ENCODERS[name], OBS, ACT, horizon=T, hidden=8, embed_dim=4)
     td = collected()
     assert torch.isfinite(ReconstructionLoss(encoder, decoder)(td)[keys.LOSS_RECONSTRUCTION])
     SENLoss(small_policy(), encoder)(td)[keys.LOSS_SEN].backward()
@@ -214,22 +216,22 @@ def test_swapping_the_encoder_is_one_argument(name):
 # ---------------------------------------------------------------------- key checks
 def test_key_mismatches_name_the_key():
     policy = small_policy()
-    encoder = make_encoder("lstm", OBS, ACT, hidden=8, embed_dim=4)
-    decoder = make_decoder("lstm", OBS, ACT, hidden=8, embed_dim=4)
+    encoder = make_encoder(LSTMSeq, OBS, ACT, hidden=8, embed_dim=4)
+    decoder = make_decoder(LSTMSeq, OBS, ACT, hidden=8, embed_dim=4)
     obs_only = TensorDictModule(torch.nn.Linear(OBS, 4), in_keys=[keys.OBS], out_keys=[keys.EMBEDDING])
     with pytest.raises(KeyError, match="'action'"):
         SENLoss(policy, obs_only)
     with pytest.raises(KeyError, match="'reward_pred'"):
         SENLoss(policy, encoder, embedding_key=keys.REWARD_PRED)
-    other_encoder = make_encoder("lstm", OBS, ACT, hidden=8, embed_dim=4, out_key="latent")
+    other_encoder = make_encoder(LSTMSeq, OBS, ACT, hidden=8, embed_dim=4, out_key="latent")
     with pytest.raises(KeyError, match="'embedding'"):
         ReconstructionLoss(other_encoder, decoder)
     with pytest.raises(KeyError, match="'reconstruction'"):
-        ReconstructionLoss(encoder, make_decoder("lstm", OBS, ACT, target="reward", hidden=8, embed_dim=4))
+        ReconstructionLoss(encoder, make_decoder(LSTMSeq, OBS, ACT, target="reward", hidden=8, embed_dim=4))
     with pytest.raises(KeyError, match="'observation'"):
         SENLoss(policy, encoder)(collected().exclude(keys.OBS))
     with pytest.raises(KeyError, match="reward"):
-        RewardPredictionLoss(encoder, make_decoder("lstm", OBS, ACT, target="reward", hidden=8, embed_dim=4))(
+        RewardPredictionLoss(encoder, make_decoder(LSTMSeq, OBS, ACT, target="reward", hidden=8, embed_dim=4))(
             collected().exclude((keys.NEXT, keys.REWARD))
         )
     with pytest.raises(ValueError, match="form"):
@@ -244,13 +246,13 @@ def test_losses_refuse_modules_that_read_labels():
 
 
 def test_loss_parameters_are_the_modules_own_and_restore_from_a_state_dict():
-    encoder, decoder = (make("lstm", OBS, ACT, hidden=8, embed_dim=4) for make in (make_encoder, make_decoder))
+    encoder, decoder = (make(LSTMSeq, OBS, ACT, hidden=8, embed_dim=4) for make in (make_encoder, make_decoder))
     loss = ReconstructionLoss(encoder, decoder)
     # an optimizer over loss.parameters() moves the very encoder and decoder the recipe holds
     assert {id(p) for p in loss.parameters()} == {id(p) for p in [*encoder.parameters(), *decoder.parameters()]}
     encoder.fit_normalizer(collected())
-    fresh = make_encoder("lstm", OBS, ACT, hidden=8, embed_dim=4)
-    ReconstructionLoss(fresh, make_decoder("lstm", OBS, ACT, hidden=8, embed_dim=4)).load_state_dict(loss.state_dict())
+    fresh = make_encoder(LSTMSeq, OBS, ACT, hidden=8, embed_dim=4)
+    ReconstructionLoss(fresh, make_decoder(LSTMSeq, OBS, ACT, hidden=8, embed_dim=4)).load_state_dict(loss.state_dict())
     for a, b in zip(encoder.state_dict().values(), fresh.state_dict().values()):
         torch.testing.assert_close(a, b)
 
@@ -282,7 +284,7 @@ def test_sen_forms_on_a_known_batch():
 
 
 def test_sen_needs_two_systems():
-    policy, encoder = small_policy(), make_encoder("gru", OBS, ACT, hidden=8, embed_dim=4)
+    policy, encoder = small_policy(), make_encoder(GRUSeq, OBS, ACT, hidden=8, embed_dim=4)
     loss = SENLoss(policy, encoder)
     with pytest.raises(ValueError, match="at least 2 systems"):
         loss(collected()[:1])
@@ -290,7 +292,7 @@ def test_sen_needs_two_systems():
 
 
 def test_sen_default_relative_eps_is_one_hundredth():
-    policy, encoder = small_policy(), make_encoder("gru", OBS, ACT, hidden=8, embed_dim=4)
+    policy, encoder = small_policy(), make_encoder(GRUSeq, OBS, ACT, hidden=8, embed_dim=4)
     td = collected()
     default = SENLoss(policy, encoder, form="relative")(td)[keys.LOSS_SEN]
     torch.testing.assert_close(default, SENLoss(policy, encoder, form="relative", relative_eps=1e-2)(td)[keys.LOSS_SEN])
@@ -309,7 +311,7 @@ def test_sen_inputs_are_the_policys_and_the_embedders_other_inputs():
 
 def test_sen_graph_reaches_the_policys_parameters_only():
     """Every leaf SEN's backward would accumulate a gradient into is a policy parameter."""
-    policy, encoder = small_policy(), make_encoder("lstm", OBS, ACT, hidden=8, embed_dim=4)
+    policy, encoder = small_policy(), make_encoder(LSTMSeq, OBS, ACT, hidden=8, embed_dim=4)
     loss = SENLoss(policy, encoder)(collected())[keys.LOSS_SEN]
     leaves, seen, stack = set(), set(), [loss.grad_fn]
     while stack:
@@ -334,8 +336,8 @@ def test_losses_accept_nested_keys_outside_the_system_tree():
 def test_normalized_reconstruction_is_the_mse_in_normalised_coordinates():
     """The observation part of the error is divided by the normaliser's scale, the action part is not
     (a batch whose B and T both differ from OBS + ACT)."""
-    encoder = make_encoder("gru", OBS, ACT, hidden=8, embed_dim=4)
-    decoder = make_decoder("gru", OBS, ACT, hidden=8, embed_dim=4)
+    encoder = make_encoder(GRUSeq, OBS, ACT, hidden=8, embed_dim=4)
+    decoder = make_decoder(GRUSeq, OBS, ACT, hidden=8, embed_dim=4)
     td = collected()[:4, :3]
     td[keys.OBS] = td[keys.OBS] * torch.tensor([1.0, 10.0, 100.0])
     encoder.fit_normalizer(td)

@@ -6,11 +6,12 @@ import pytest
 import torch
 from tensordict import TensorDict
 
+from components import registry
 from components.encoders import make_decoder, make_encoder
 from components.policies import make_policy
+from components.registry import ENCODERS
 from intersad import keys
 from intersad.checkpoint import Checkpointer
-from intersad.fleet import make_fleet
 from intersad.losses import ReconstructionLoss, SENLoss
 from intersad.population import PopulationFleet, StackedModules
 from intersad.replay import make_trajectory_buffer
@@ -25,13 +26,13 @@ class _Interrupt(Exception):
 
 def _member(seed, directory=None, encoder="lstm", stop_at=None, **fleet):
     """A small cheetah member of seed ``seed``; with ``stop_at`` its selection raises at that iteration."""
-    env = make_fleet("cheetah", **{"num_systems": 10, "anomaly_ratio": 0.0, "num_probe": 4, "horizon": 4,
+    env = registry.make_fleet("cheetah", **{"num_systems": 10, "anomaly_ratio": 0.0, "num_probe": 4, "horizon": 4,
                                    "obs_noise": 0.02, "seed": seed, **fleet})
     torch.manual_seed(seed)
     obs_dim, act_dim = env.observation_spec[keys.OBS].shape[-1], env.action_spec.shape[-1]
     policy = make_policy(obs_dim, act_dim, hidden=(16, 16))
-    enc = make_encoder(encoder, obs_dim, act_dim, hidden=8, embed_dim=4, horizon=4)
-    dec = make_decoder(encoder, obs_dim, act_dim, hidden=8, embed_dim=4, horizon=4)
+    enc = make_encoder(ENCODERS[encoder], obs_dim, act_dim, hidden=8, embed_dim=4, horizon=4)
+    dec = make_decoder(ENCODERS[encoder], obs_dim, act_dim, hidden=8, embed_dim=4, horizon=4)
     storage = None if directory is None else directory / "replay" / f"seed{seed}" / "storage"
     calls = iter(range(3, 100, 2))
 
@@ -85,8 +86,8 @@ def test_population_fleet_members_draw_exactly_what_they_draw_alone():
     """Slots, initial states and noise come from each member's seeds; one shared batch steps the physics."""
     kw = dict(num_systems=10, num_probe=4, horizon=3, obs_noise=0.05, anomaly_ratio=0.3)
     seeds = (5, 6, 7)  # the defective systems sit elsewhere in each member's fleet
-    fleet = PopulationFleet([make_fleet("cheetah", **kw, seed=s) for s in seeds])
-    alone = [make_fleet("cheetah", **kw, seed=s) for s in seeds]
+    fleet = PopulationFleet([registry.make_fleet("cheetah", **kw, seed=s) for s in seeds])
+    alone = [registry.make_fleet("cheetah", **kw, seed=s) for s in seeds]
     assert not torch.equal(alone[1].labels, alone[2].labels)
     assert fleet.batch_size == (3, 4) and fleet.action_spec.shape == (3, 4, 6)
     actions = torch.rand(7, 3, 4, 6, generator=torch.Generator().manual_seed(0)) * 2 - 1
@@ -101,7 +102,8 @@ def test_population_fleet_members_draw_exactly_what_they_draw_alone():
         outs = [f.step(o.set(keys.ACTION, a[k]))[keys.NEXT] for k, (f, o) in enumerate(zip(alone, outs))]
     for k in range(3):  # a member's physics is its window on the shared batch
         assert (fleet.members[k].physics_state() == alone[k].physics_state()).all()
-    one, solo = PopulationFleet([make_fleet("cheetah", **kw, seed=9)]), make_fleet("cheetah", **kw, seed=9)
+    one, solo = PopulationFleet([registry.make_fleet("cheetah", **kw, seed=9)]), registry.make_fleet("cheetah", **kw,
+                                                                                                     seed=9)
     assert one.batch_size == (1, 4) and (one.reset()[0] == solo.reset()).all()
     bad = torch.zeros(3, 4, 6)
     bad[1, 2, 0] = float("nan")
@@ -113,7 +115,7 @@ def test_population_fleet_members_draw_exactly_what_they_draw_alone():
 
 def test_a_partial_reset_restarts_only_the_members_and_slots_it_names():
     kw = dict(num_systems=6, num_probe=3, horizon=5, obs_noise=0.0, anomaly_ratio=0.0)
-    fleet = PopulationFleet([make_fleet("cheetah", **kw, seed=s) for s in (1, 2)])
+    fleet = PopulationFleet([registry.make_fleet("cheetah", **kw, seed=s) for s in (1, 2)])
     out = fleet.reset()
     out = fleet.step(out.set(keys.ACTION, torch.ones(2, 3, 6)))[keys.NEXT]
     mask = torch.zeros(2, 3, 1, dtype=torch.bool)
@@ -135,11 +137,12 @@ def test_population_fleet_refuses_members_that_cannot_share_a_batch():
     with pytest.raises(ValueError, match="at least one member"):
         PopulationFleet([])
     with pytest.raises(ValueError, match="horizon"):
-        PopulationFleet([make_fleet("cheetah", num_systems=4, horizon=3), make_fleet("cheetah", num_systems=4)])
+        PopulationFleet([registry.make_fleet("cheetah", num_systems=4, horizon=3),
+                         registry.make_fleet("cheetah", num_systems=4)])
     with pytest.raises(ValueError, match="body"):
-        PopulationFleet([make_fleet("cheetah", num_systems=4), make_fleet("walker", num_systems=4)])
+        PopulationFleet([registry.make_fleet("cheetah", num_systems=4), registry.make_fleet("walker", num_systems=4)])
     with pytest.raises(ValueError, match="backend=reference"):
-        PopulationFleet([make_fleet("cheetah", num_systems=2), make_fleet("cheetah", num_systems=2,
+        PopulationFleet([registry.make_fleet("cheetah", num_systems=2), registry.make_fleet("cheetah", num_systems=2,
                                                                          backend="reference")])
 
 
@@ -192,7 +195,7 @@ def test_stacked_modules_clip_each_member_as_torch_clips_it_alone():
 
 @pytest.mark.parametrize("encoder", ["lstm", "gru"])
 def test_recurrent_models_under_vmap_equal_torchs_own_kernel(encoder):
-    encs = [make_encoder(encoder, 5, 2, hidden=6, embed_dim=3) for _ in range(3)]
+    encs = [make_encoder(ENCODERS[encoder], 5, 2, hidden=6, embed_dim=3) for _ in range(3)]
     stack = StackedModules([{"enc": e} for e in encs])
     td = TensorDict({keys.OBS: torch.randn(3, 4, 7, 5), keys.ACTION: torch.rand(3, 4, 7, 2)}, [3, 4, 7])
     out = stack.call("enc", td)[keys.EMBEDDING]
@@ -289,7 +292,7 @@ def test_a_population_killed_after_its_last_save_writes_its_members_on_the_resum
 def test_a_run_resumes_a_seed_started_alone_alone_and_trains_the_rest_as_a_population(tmp_path):
     from omegaconf import OmegaConf
 
-    from intersad.pipeline import Run, Variant
+    from intersad.run import Run, Variant
 
     cfg = OmegaConf.create({
         "run_dir": str(tmp_path), "seed": 0, "torch_threads": 1, "progress": False,

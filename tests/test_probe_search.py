@@ -3,8 +3,8 @@
 import pytest
 import torch
 
-from components.policies import OpenLoopSequence
 from intersad.probe_search import SearchSchedule, search_probe
+from intersad.probes import OpenLoopSequence
 
 TARGET = torch.linspace(-0.8, 0.8, 10 * 3).reshape(10, 3)
 

@@ -12,11 +12,11 @@ import torch
 from hydra import compose, initialize_config_dir
 from hydra.errors import ConfigCompositionException
 
-from components.encoders import make_decoder, make_encoder
+from components import registry
+from components.encoders import LSTMSeq, make_decoder, make_encoder
 from components.policies import make_policy
 from intersad import keys
 from intersad.checkpoint import BodyMismatchError, Checkpointer
-from intersad.fleet import make_fleet
 from intersad.losses import ReconstructionLoss, SENLoss
 from intersad.replay import make_trajectory_buffer
 from intersad.training import TrainSchedule, train
@@ -112,11 +112,11 @@ def test_unknown_config_key_is_refused(recipe):
 
 def _parts(seed=0):
     torch.manual_seed(seed)
-    env = make_fleet("cheetah", num_systems=12, anomaly_ratio=0.0, num_probe=4, obs_noise=0.02, seed=seed)
+    env = registry.make_fleet("cheetah", num_systems=12, anomaly_ratio=0.0, num_probe=4, obs_noise=0.02, seed=seed)
     obs_dim, act_dim = env.observation_spec[keys.OBS].shape[-1], env.action_spec.shape[-1]
     policy = make_policy(obs_dim, act_dim, hidden=(32, 32))
-    enc = make_encoder("lstm", obs_dim, act_dim, hidden=8, embed_dim=4)
-    dec = make_decoder("lstm", obs_dim, act_dim, hidden=8, embed_dim=4)
+    enc = make_encoder(LSTMSeq, obs_dim, act_dim, hidden=8, embed_dim=4)
+    dec = make_decoder(LSTMSeq, obs_dim, act_dim, hidden=8, embed_dim=4)
     return env, policy, ReconstructionLoss(enc, dec), SENLoss(policy, enc)
 
 

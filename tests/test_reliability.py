@@ -12,10 +12,13 @@ import numpy as np
 import pytest
 from hydra import compose, initialize_config_dir
 from hypothesis import given
+from sklearn.base import BaseEstimator
+from sklearn.ensemble import IsolationForest
 
+from components import registry
 from intersad.checkpoint import CheckpointError, load_checkpoint
 from intersad.config import ConfigError, validate
-from intersad.pipeline import config_changes
+from intersad.run import config_changes
 
 ROOT = Path(__file__).resolve().parents[1]
 ENV = {**os.environ, "PYTHONWARNINGS": "ignore"}
@@ -59,24 +62,31 @@ BAD = [
     ("intersad_t", "train.lr_model=-1", "train.lr_model=-1: must be a finite number > 0"),
     ("intersad_t", "train.seeds=0", "train.seeds=0: must be a count >= 1"),
     ("intersad_t", "train.seeds=[1,1]", "train.seeds=[1, 1]: must be a count >= 1 or a non-empty list of distinct"),
-    ("intersad_t", "train.contamination=1.0", "train.contamination=1.0: must be a finite number >= 0 and < 1"),
+    ("intersad_t", "train.anomaly_ratio=1.0", "train.anomaly_ratio=1.0: must be a finite number >= 0 and < 1"),
     ("intersad_t", "test.anomaly_ratio=1.5", "test.anomaly_ratio=1.5: must be a finite number > 0 and < 1"),
     ("intersad_t", "test.repeats=0", "test.repeats=0: must be an int >= 1"),
     ("intersad_t", "test.num_systems=0", "test.num_systems=0: must be an int >= 2"),
     ("intersad_t", "test.num_systems=5", "test.num_systems=5 with test.anomaly_ratio=0.1: 0 anomalous systems"),
-    ("intersad_t", "test.detector=bogus", "test.detector=bogus: must be one of ['iforest', 'lof', 'ocsvm']"),
+    ("intersad_t", "test.detector=bogus", "test.detector=bogus: unknown detector 'bogus'; short names: ['copod'"),
+    ("intersad_t", "test.detector={name:iforest,trees:5}", "test.detector={name: iforest, trees: 5}: got an"),
+    ("intersad_t", "test.detector={_target_:no.Such}", "test.detector={_target_: no.Such}: _target_ 'no.Such'"),
+    ("intersad_t", "baselines.detectors=[iforest,knm]", "baselines.detectors=[iforest, knm]: entry 1: unknown"),
+    ("intersad_t", "env.body=octopus", "env.body=octopus: unknown body 'octopus' (field 'body'); shipped: ['ant'"),
+    ("intersad_t", "env.body=/no/robot.xml", "env.body=/no/robot.xml: body '/no/robot.xml': no such MJCF file"),
+    ("intersad_t", "policy.name=rnn", "policy={name: rnn, hidden: [400, 300]}: unknown policy 'rnn'"),
     ("intersad_t", "test.feature=bogus", "test.feature=bogus: must be one of ['state', 'trajectory']"),
     ("intersad_t", "test.feature=embedding", "test.feature=embedding: must be one of ['state', 'trajectory']"),
     ("intersad_t", "env.horizon=0", "env.horizon=0: must be an int >= 1"),
     ("intersad_t", "env.reset=random", "env.reset=random: must be one of ['paper', 'dm_control']"),
     ("intersad_t", "env.obs_noise=-0.1", "env.obs_noise=-0.1: must be a finite number >= 0"),
     ("intersad_t", "env.backend=gpu", "env.backend=gpu: must be one of ['fast', 'reference']"),
-    ("intersad_t", "model.encoder=rnn", "model.encoder=rnn: must be one of"),
+    ("intersad_t", "model.encoder=rnn", "model.encoder=rnn: unknown encoder 'rnn'; short names: ['gru', 'lstm'"),
+    ("intersad_t", "model.decoder=rnn", "model.decoder=rnn: unknown decoder 'rnn'"),
     ("intersad_t", "model.hidden=0", "model.hidden=0: must be an int >= 1"),
     ("intersad_t", "search.elites=0", "search.elites=0: must be an int >= 1"),
     ("intersad_t", "search.mutation_std=0", "search.mutation_std=0: must be a finite number > 0"),
     ("intersad_t", "proxy.radius=[1.1,0.9]", "proxy.radius=[1.1, 0.9]: must be [low, high]"),
-    ("intersad_t", "proxy.detectors=[]", "proxy.detectors=[]: must be a list of at least 1 entries"),
+    ("intersad_t", "proxy.detectors=[]", "proxy.detectors=[]: must be a list of at least 1 detector(s)"),
     ("intersad_t", "sen.form=l1", "sen.form=l1: must be one of ['norm', 'variance', 'relative']"),
     ("intersad_t", "baselines.ablations=[dropout]", "baselines.ablations=[dropout]: must be a list of entries"),
     ("intersad_t", "baselines.ddpg=maybe", "baselines.ddpg=maybe: must be true or false"),
@@ -88,7 +98,8 @@ BAD = [
     ("intersad_r", "anomaly.strengths=[]", "anomaly.strengths=[]: must be a list of at least 1 finite number"),
     ("intersad_r", "test.anomaly_ratio=0.001", "test.num_systems=300 with test.anomaly_ratio=0.001: 0 anomalous"),
     ("intersad_r", "env=virtualtaobao", "env.weights_dir: must be given"),
-    ("intersad_r", "env=cheetah_reward env.reward_anomaly=offset", "env.reward_anomaly=offset: must be one of"),
+    ("intersad_r", "env=cheetah_reward env.reward_anomaly=offset", "env.reward_anomaly=offset: unknown reward_anomaly"),
+    ("intersad_r", "env.simulator=taobao", "env.simulator=taobao: unknown users 'taobao'"),
 ]
 
 
@@ -231,27 +242,29 @@ def _one_line_error_after_training(proc):
 
 
 # --------------------------------------------------------------------------------- diverging bodies
-class _Backwards:
+class _Backwards(BaseEstimator):
     """A detector that ranks the stranger a system looks the lower (PyOD contract)."""
 
     def fit(self, x):
-        from sklearn.ensemble import IsolationForest
-
-        self.decision_scores_ = IsolationForest(random_state=0).fit(x).score_samples(x)  # higher = more normal
+        self.forest_ = IsolationForest(random_state=0).fit(x)
+        self.decision_scores_ = self.decision_function(x)
         return self
+
+    def decision_function(self, x):
+        return self.forest_.score_samples(x)  # higher = more normal
 
 
 def test_systems_that_diverge_are_ranked_first_by_every_method_and_counted():
-    from components.policies import SharedRandomSequence
-    from intersad.defects import Defect, joint_damping
+    from components.detectors import LOF, IForest
     from intersad.evaluation import Method, evaluate, tables
-    from intersad.fleet import make_fleet
+    from intersad.probes import SharedRandomSequence
+    from intersad.spec_edits import Defect, joint_damping
 
     unstable_knee = Defect(joint_damping(["bthigh"], value=-1e4), name="negative_damping")
     methods = [Method(name, lambda r: SharedRandomSequence(10, 6, seed=r), detector, "state")
-               for name, detector in (("iforest", "iforest"), ("lof", "lof"), ("backwards", _Backwards()))]
+               for name, detector in (("iforest", IForest()), ("lof", LOF()), ("backwards", _Backwards()))]
     with pytest.warns(UserWarning, match="went unstable"):
-        results = evaluate(methods, lambda s: make_fleet("cheetah", num_systems=40, anomaly_ratio=0.25,
+        results = evaluate(methods, lambda s: registry.make_fleet("cheetah", num_systems=40, anomaly_ratio=0.25,
                                                          defect=unstable_knee, obs_noise=0.02, seed=s),
                            repeats=2, seed=0, progress=False)
     table = tables(results, methods)["methods"]

@@ -4,7 +4,7 @@ import pytest
 import torch
 
 from components.rra import RRA, env_pull
-from components.users import make_users
+from components.users import SyntheticUsersEnv, make_users
 
 
 def _bernoulli(p, seed=0):
@@ -33,9 +33,9 @@ def test_rra_scores_gaussian_outlier_highest_within_budget():
 
 
 def test_rra_on_users_pulls_pages():
-    env = make_users("synthetic", 100, anomaly_ratio=0.1, seed=0)
+    env = make_users(SyntheticUsersEnv, 100, anomaly_ratio=0.1, seed=0)
     rra = RRA(reward_range=10.0, max_rounds=25).fit(env_pull(env, shared_actions=True), env.num_systems)
     assert rra.decision_scores_.shape == (100,) and rra.num_pulls_ == 2500
     assert torch.isfinite(rra.decision_scores_).all()
     with pytest.raises(ValueError, match="num_probe"):
-        env_pull(make_users("synthetic", 100, num_probe=10))
+        env_pull(make_users(SyntheticUsersEnv, 100, num_probe=10))

@@ -5,7 +5,8 @@ import numpy as np
 import pytest
 
 from components.bodies import CHEETAH
-from components.policies import SharedRandomSequence
+from components.detectors import LOF, IForest
+from intersad.probes import SharedRandomSequence
 from intersad.sensitivity import PerturbationRanges, SensitivityProxy, random_perturbation
 
 OFF = dict(radius=None, density=None, gear=None, damping=None)
@@ -37,7 +38,7 @@ def test_draws_depend_on_the_generator():
 
 def test_proxy_measures_how_visible_its_perturbations_are():
     probe = SharedRandomSequence(10, 6, seed=0)
-    kw = dict(num_normal=150, per_group=15, obs_noise=0.02, seed=4)
+    kw = dict(num_normal=150, per_group=15, obs_noise=0.02, seed=4, detectors={"iforest": IForest()})
     strong = SensitivityProxy(CHEETAH, ranges=PerturbationRanges(**{**OFF, "gear": (0.3, 0.5), "damping": (4.0, 6.0)}),
                               **kw)
     unit = PerturbationRanges(radius=(1, 1), density=(1, 1), gear=(1, 1), damping=(1, 1))
@@ -53,7 +54,7 @@ def test_proxy_measures_how_visible_its_perturbations_are():
 def test_proxy_picks_the_detector_that_reads_the_probe_best():
     probe = SharedRandomSequence(10, 6, seed=1)
     proxy = SensitivityProxy(CHEETAH, num_normal=150, per_group=15, obs_noise=0.02, seed=2,
-                             detectors=["iforest", "lof"])
+                             detectors={"iforest": IForest(), "lof": LOF()})
     scores = proxy.scores(probe)
     means = {d: np.mean(list(s.values())) for d, s in scores.items()}
     name, value = proxy.best_detector(probe)
@@ -61,15 +62,16 @@ def test_proxy_picks_the_detector_that_reads_the_probe_best():
 
 
 def test_proxy_refuses_an_empty_fleet_or_no_kind():
+    one = {"iforest": IForest()}
     with pytest.raises(ValueError, match="num_normal"):
-        SensitivityProxy(CHEETAH, num_normal=0)
+        SensitivityProxy(CHEETAH, num_normal=0, detectors=one)
     with pytest.raises(ValueError, match="draws"):
-        SensitivityProxy(CHEETAH, draws=0)
+        SensitivityProxy(CHEETAH, draws=0, detectors=one)
     with pytest.raises(ValueError, match="perturbs"):
-        SensitivityProxy(CHEETAH, ranges=PerturbationRanges(**OFF))
+        SensitivityProxy(CHEETAH, ranges=PerturbationRanges(**OFF), detectors=one)
     with pytest.raises(ValueError, match="detectors"):
-        SensitivityProxy(CHEETAH, detectors=[])
-    with pytest.raises(KeyError, match="bogus"):
-        SensitivityProxy(CHEETAH, num_normal=5, per_group=1, detectors=["iforest", "bogus"])
+        SensitivityProxy(CHEETAH, detectors={})
+    with pytest.raises(TypeError, match="detector contract"):
+        SensitivityProxy(CHEETAH, num_normal=5, per_group=1, detectors={"iforest": IForest(), "bogus": object()})
     with pytest.raises(ValueError, match="PerturbationRanges.gear"):
         PerturbationRanges(gear=(1.2, 0.8))

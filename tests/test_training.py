@@ -5,11 +5,11 @@ import torch
 from tensordict.nn import TensorDictSequential
 from torchrl.modules import AdditiveGaussianModule
 
-from components.encoders import make_decoder, make_encoder
+from components import registry
+from components.encoders import LSTMSeq, make_decoder, make_encoder
 from components.policies import make_policy
 from intersad import keys
 from intersad.checkpoint import Checkpointer
-from intersad.fleet import make_fleet
 from intersad.losses import ReconstructionLoss, SENLoss
 from intersad.replay import make_trajectory_buffer
 from intersad.training import TrainSchedule, train
@@ -41,12 +41,13 @@ def _contaminated_run(directory, iterations, relabel=None):
     """A short training run on a fleet with 3 defective systems of 10; ``relabel(labels)`` replaces
     the labels the fleet reports (under ``keys.SYSTEM``) without touching its systems."""
     torch.manual_seed(0)
-    env = make_fleet("cheetah", num_systems=10, anomaly_ratio=0.3, num_probe=5, horizon=4, obs_noise=0.02, seed=0)
+    env = registry.make_fleet("cheetah", num_systems=10, anomaly_ratio=0.3, num_probe=5, horizon=4, obs_noise=0.02,
+                              seed=0)
     if relabel is not None:
         env.labels = relabel(env.labels.clone())
     obs_dim, act_dim = env.observation_spec[keys.OBS].shape[-1], env.action_spec.shape[-1]
     policy = make_policy(obs_dim, act_dim, hidden=(16, 16))
-    enc, dec = (make("lstm", obs_dim, act_dim, hidden=8, embed_dim=4) for make in (make_encoder, make_decoder))
+    enc, dec = (make(LSTMSeq, obs_dim, act_dim, hidden=8, embed_dim=4) for make in (make_encoder, make_decoder))
     model_loss = ReconstructionLoss(enc, dec)
     buffer = make_trajectory_buffer(100, scratch_dir=directory / "replay" / "storage", batch_size=5)
     train(env=env, policy=policy, model_loss=model_loss, sen_loss=SENLoss(policy, enc), buffer=buffer,

@@ -8,7 +8,7 @@ import pytest
 import torch
 from torchrl.envs.utils import check_env_specs
 
-from components.users import WEIGHTS_ENV_VAR, SyntheticUsersEnv, VirtualTaobaoEnv, make_users, profiles
+from components.users import WEIGHTS_ENV_VAR, SyntheticUsersEnv, VirtualTaobaoEnv, make_users, users_env
 from components.users.virtualtaobao import SHA1
 from intersad import keys
 from intersad.anomalies import FakeClicks, RewardBias, RewardScale, choose_anomalous
@@ -38,7 +38,7 @@ def _random_rollout(env, seed=0):
 def _check_layout(env, traj):
     prof = env.user_profile
     assert prof.shape == (env.num_systems, 88)
-    for group, size in zip(prof.split(profiles.GROUP_SIZES, dim=-1), (8, 8, 11, 11, 11, 11, 2, 2, 3, 18, 3)):
+    for group, size in zip(prof.split(users_env.GROUP_SIZES, dim=-1), (8, 8, 11, 11, 11, 11, 2, 2, 3, 18, 3)):
         assert group.shape[-1] == size
         assert torch.equal(group.sum(-1), torch.ones(env.num_systems))
     obs = traj[keys.OBS]
@@ -188,10 +188,10 @@ def test_choose_anomalous_and_sensor_faults():
 
 
 def test_make_users(monkeypatch):
-    env = make_users("synthetic", 200, anomaly_ratio=0.05, fake_click_ratio=0.005, num_probe=32, seed=1)
+    env = make_users(SyntheticUsersEnv, 200, anomaly_ratio=0.05, fake_click_ratio=0.005, num_probe=32, seed=1)
     assert env.labels.sum() == 10 and env.num_probe == 32 and env.reward_anomaly.num_faked == 1
-    with pytest.raises(ValueError, match="name='nope'"):
+    with pytest.raises(TypeError, match="simulator='nope'"):
         make_users("nope", 10)
     monkeypatch.delenv(WEIGHTS_ENV_VAR, raising=False)
     with pytest.raises(ValueError, match=WEIGHTS_ENV_VAR):
-        make_users("virtualtaobao", 10)
+        make_users(VirtualTaobaoEnv, 10)

@@ -1,7 +1,7 @@
 """A built-in synthetic recommender-user fleet: ``SyntheticUsersEnv``, needing no model files.
 
 The default user simulator on a fresh machine. It keeps VirtualTaobao's interface and state layout
-(``components.users.profiles``: 91-d state = 88-d multi-one-hot profile, last clicks, last second
+(``components.users.users_env``: 91-d state = 88-d multi-one-hot profile, last clicks, last second
 response, page count; 27-d action in [-1, 1]; reward = clicks on a page, 0..10) and its regime
 under random recommendations (most pages 0 or 1 click), from a small documented generative model.
 
@@ -38,10 +38,10 @@ import math
 
 import torch
 
-from components.users import profiles
+from components.users import users_env
 
 
-class SyntheticUsersEnv(profiles.UsersEnv):
+class SyntheticUsersEnv(users_env.UsersEnv):
     """A fleet of ``num_users`` synthetic users, probed ``num_probe`` at a time for ``horizon`` pages.
 
     Args:
@@ -97,45 +97,45 @@ class SyntheticUsersEnv(profiles.UsersEnv):
         self.recovery = float(recovery)
         self.drift = float(drift)
 
-        world = profiles.generator(world_seed, "synthetic/world")
-        category_logits = torch.randn(profiles.PROFILE_DIM, generator=world)
-        taste_map = torch.randn(profiles.ACTION_DIM, profiles.PROFILE_DIM, generator=world)
+        world = users_env.generator(world_seed, "synthetic/world")
+        category_logits = torch.randn(users_env.PROFILE_DIM, generator=world)
+        taste_map = torch.randn(users_env.ACTION_DIM, users_env.PROFILE_DIM, generator=world)
 
-        users = profiles.generator(user_seed, "synthetic/users")
-        self.user_profile = profiles.sample_profiles(category_logits.expand(num_users, -1), users)
-        personal = torch.randn(num_users, profiles.ACTION_DIM, generator=users)
-        groups = len(profiles.GROUP_SIZES)
+        users = users_env.generator(user_seed, "synthetic/users")
+        self.user_profile = users_env.sample_profiles(category_logits.expand(num_users, -1), users)
+        personal = torch.randn(num_users, users_env.ACTION_DIM, generator=users)
+        groups = len(users_env.GROUP_SIZES)
         self.base_preference = self.user_profile @ taste_map.T / math.sqrt(groups) + preference_noise * personal
-        self._taste = torch.zeros(self.num_probe, profiles.ACTION_DIM)  # current taste of each slot
+        self._taste = torch.zeros(self.num_probe, users_env.ACTION_DIM)  # current taste of each slot
 
     def _seed_systems(self, seed: int) -> None:
-        self._responses = profiles.generator(seed, "synthetic/responses")
+        self._responses = users_env.generator(seed, "synthetic/responses")
 
     def _reset_systems(self, system_index: torch.Tensor, slots: torch.Tensor) -> torch.Tensor:
         self._taste[slots] = self.base_preference[system_index]
         zeros = torch.zeros(system_index.numel())
-        return profiles.user_state(self.user_profile[system_index], zeros, zeros, zeros)
+        return users_env.user_state(self.user_profile[system_index], zeros, zeros, zeros)
 
     @torch.no_grad()  # the simulator is a black box: no gradient flows through the users
     def _step_systems(self, action: torch.Tensor):
         action = action.to(torch.float32)
-        interest = (self._taste * action).sum(-1) / math.sqrt(profiles.ACTION_DIM)
+        interest = (self._taste * action).sum(-1) / math.sqrt(users_env.ACTION_DIM)
         u = torch.rand(self.num_probe, generator=self._responses)
         noise = self.click_noise * (u.log() - (-u).log1p())  # Logistic(0, click_noise); u = 0 gives 0 clicks
         cleared = torch.floor((interest + noise - self.click_threshold) / self.click_step) + 1
-        clicks = cleared.clamp(0, profiles.MAX_CLICKS)
+        clicks = cleared.clamp(0, users_env.MAX_CLICKS)
         p_buy = torch.sigmoid(interest - 3.0)
         second = torch.binomial(clicks, p_buy.expand_as(clicks), generator=self._responses)
-        second = second.clamp(max=profiles.MAX_SECOND)
+        second = second.clamp(max=users_env.MAX_SECOND)
 
         base = self.base_preference[self._slots]
-        drift = torch.randn(self.num_probe, profiles.ACTION_DIM, generator=self._responses)
+        drift = torch.randn(self.num_probe, users_env.ACTION_DIM, generator=self._responses)
         self._taste = (
             self._taste
             + self.recovery * (base - self._taste)
-            - self.satiation * (clicks / profiles.MAX_CLICKS).unsqueeze(-1) * action
+            - self.satiation * (clicks / users_env.MAX_CLICKS).unsqueeze(-1) * action
             + self.drift * drift
         )
         page = (self._steps + 1).to(torch.float32)
-        obs = profiles.user_state(self.user_profile[self._slots], clicks, second, page)
+        obs = users_env.user_state(self.user_profile[self._slots], clicks, second, page)
         return obs, clicks, torch.zeros(self.num_probe, dtype=torch.bool)

@@ -35,7 +35,7 @@ from pathlib import Path
 import torch
 from torch import nn
 
-from components.users import profiles
+from components.users import users_env
 
 SHA1 = {
     "generator_model.pt": "0439add66cb3b478ce91573f498befa7822d3091",
@@ -43,9 +43,9 @@ SHA1 = {
     "action_model.pt": "15edbcb8be31caebbea0af7487bc2ef282b1e892",
 }
 _LAYERS = {  # Linear sizes of each nn.Sequential, LeakyReLU between them
-    "generator_model.pt": (128, 128, profiles.PROFILE_DIM),
-    "leave_model.pt": (profiles.PROFILE_DIM, 128, 256, 101),
-    "action_model.pt": (profiles.PROFILE_DIM + 1 + profiles.ACTION_DIM, 128, 256, 11 + 10),
+    "generator_model.pt": (128, 128, users_env.PROFILE_DIM),
+    "leave_model.pt": (users_env.PROFILE_DIM, 128, 256, 101),
+    "action_model.pt": (users_env.PROFILE_DIM + 1 + users_env.ACTION_DIM, 128, 256, 11 + 10),
 }
 SEED_DIM = 128
 
@@ -84,7 +84,7 @@ def load_models(weights_dir: str | Path) -> dict[str, nn.Sequential]:
     return models
 
 
-class VirtualTaobaoEnv(profiles.UsersEnv):
+class VirtualTaobaoEnv(users_env.UsersEnv):
     """A fleet of ``num_users`` VirtualTaobao users, probed ``num_probe`` at a time for ``horizon`` pages.
 
     Args:
@@ -118,19 +118,19 @@ class VirtualTaobaoEnv(profiles.UsersEnv):
         super().__init__(num_users, labels=labels, num_probe=num_probe, horizon=horizon, obs_noise=obs_noise,
                          seed=seed, device=device, reward_anomaly=reward_anomaly)
         self.response_model = models["action_model.pt"]
-        gen = profiles.generator(user_seed, "virtualtaobao/users")
+        gen = users_env.generator(user_seed, "virtualtaobao/users")
         with torch.no_grad():
             z = torch.rand(num_users, SEED_DIM, generator=gen)
-            self.user_profile = profiles.sample_profiles(models["generator_model.pt"](z), gen)
+            self.user_profile = users_env.sample_profiles(models["generator_model.pt"](z), gen)
             leave_logits = models["leave_model.pt"](self.user_profile)
             self.session_length = torch.multinomial(leave_logits.softmax(-1), 1, generator=gen).squeeze(-1)
 
     def _seed_systems(self, seed: int) -> None:
-        self._responses = profiles.generator(seed, "virtualtaobao/responses")
+        self._responses = users_env.generator(seed, "virtualtaobao/responses")
 
     def _reset_systems(self, system_index: torch.Tensor, slots: torch.Tensor) -> torch.Tensor:
         zeros = torch.zeros(system_index.numel())
-        return profiles.user_state(self.user_profile[system_index], zeros, zeros, zeros)
+        return users_env.user_state(self.user_profile[system_index], zeros, zeros, zeros)
 
     @torch.no_grad()
     def _step_systems(self, action: torch.Tensor):
@@ -139,5 +139,5 @@ class VirtualTaobaoEnv(profiles.UsersEnv):
         logits = self.response_model(torch.cat([profile, page.unsqueeze(-1), action.to(torch.float32)], dim=-1))
         a = torch.multinomial(logits[:, :11].softmax(-1), 1, generator=self._responses).squeeze(-1)
         b = torch.multinomial(logits[:, 11:].softmax(-1), 1, generator=self._responses).squeeze(-1)
-        obs = profiles.user_state(profile, a, b, page + 1)
+        obs = users_env.user_state(profile, a, b, page + 1)
         return obs, a.to(torch.float32), torch.zeros(self.num_probe, dtype=torch.bool)

@@ -28,11 +28,13 @@ train:
   select_every: 0    # label-free policy selection (intersad_t); not used by InterSAD-R
   log_every: 10
 
-policy:
+policy:              # a short name and its arguments (components/registry.py POLICIES), or _target_
+  name: mlp
   hidden: [400, 300]
 
 model:
-  encoder: lstm      # lstm | gru | mlp
+  encoder: lstm      # lstm | gru | mlp | transformer, {name: gru, ...} or {_target_: my.Seq} (components/registry.py)
+  decoder: lstm      # the reward decoder's sequence model: the same choices
   hidden: 64
   embed_dim: 16
   reward_hidden: 256  # the reward decoder's LSTM (the authors': 256)
@@ -51,11 +53,12 @@ test:
   anomaly_ratio: 0.01
   repeats: 5
   seed: 1000
-  detector: ocsvm    # on the reward sequence, as the authors
+  detector: ocsvm    # InterSAD-R's, on the reward sequence as the authors: a short name, {name: ..., args} or {_target_: ...}
   feature: reward
 
 baselines:
-  random: true       # RR-iForest / RR-LOF / RR-OCSVM
+  random: true       # RR-<detector> for each of baselines.detectors
+  detectors: [iforest, lof, ocsvm]
   rra: true
   rra_rounds: 20     # RRA's pull budget: rounds of one pull per system
   ablations: [sen]   # InterSAD-R w/o SEN

@@ -2,7 +2,7 @@
 # Every value is overridable: python recipes/intersad_t.py body=walker train.iterations=4000
 defaults:
   - _self_
-  - body: cheetah    # cheetah | walker | hopper | quadruped | ant: Table I hyperparameters per body
+  - body: cheetah    # cheetah | walker | hopper | quadruped | ant (Table I settings per body) | path/to/robot.xml
   - preset: full     # full (the protocol) | smoke (a < 1 minute end-to-end check)
 
 seed: 0
@@ -10,26 +10,26 @@ run_dir: runs/intersad_t/${body.name}-${now:%Y%m%d-%H%M%S}  # pass run_dir=DIR a
 progress: true
 torch_threads: 1       # intra-op threads of torch (small networks: 1 is fastest)
 
-env:                   # the fleet (intersad.fleet.make_fleet)
-  body: ${body.name}
-  defect: null         # null: the body's shipped defect | a name in components/defects.py DEFECTS |
+env:                   # the fleet (components.registry.make_fleet -> intersad.fleet.make_fleet)
+  body: cheetah        # set by the body preset: a shipped body's name or an MJCF file
+  defect: null         # null: the body's shipped defect | a name in components/registry.py DEFECTS |
                        # a list of edits [{kind: actuator, field: gear, names: [bthigh], scale: 0.8}, ...]
   mass: density        # density: thicker limbs are heavier (the paper's physics) | settotalmass
   reset: paper         # paper: joints U(-0.1, 0.1) around nominal | dm_control: the suite's own
-  control_timestep: ${body.control_timestep}
-  obs_noise: ${body.obs_noise}
+  control_timestep: null  # seconds per action; null: the body's default (components/bodies.py)
+  obs_noise: 0.02      # set by the body preset (Table I)
   horizon: 10          # T
-  tolerance: 0.0       # manufacturing spread of normal systems
-  backend: fast        # fast (mujoco.rollout) | reference (DMControlWrapper in a SerialEnv)
+  tolerance: 0.0       # manufacturing spread: every system's defect parameters x (1 + U(-tol, tol)), normal ones too
+  backend: fast        # fast (mujoco.batch.Batch, threaded) | reference (DMControlWrapper in a SerialEnv)
 
 train:
   seeds: 1            # training seeds: a count (seed, seed+1, ...) or a list; tables pool them
   population: true     # the paper loop trains its seeds together, one batch (false: one after another)
   num_systems: 100     # training fleet
-  contamination: 0.0   # share of defective systems in the training fleet
+  anomaly_ratio: 0.0   # share of defective systems in the training fleet (test.anomaly_ratio: the test's)
   batch_size: 32       # B systems probed per iteration
-  iterations: ${body.iterations}
-  warmup: ${body.warmup}
+  iterations: 4500     # set by the body preset
+  warmup: 1000
   lr_model: 1.0e-3
   lr_policy: 1.0e-3
   grad_clip: 0.1
@@ -55,13 +55,15 @@ proxy:               # the search's label-free objective (intersad/sensitivity.p
   detectors: [iforest]  # InterSAD-T's detector: the one of these that reads its probe best on the proxy
   seed_offset: 100000  # proxy seed = seed_offset + training seed (apart from training and test fleets)
 
-policy:              # the paper loop's policy
+policy:              # the paper loop's (and DDPG's) policy: a short name and its arguments, or _target_
+  name: mlp            # components/registry.py POLICIES
   hidden: [400, 300]
 
 model:
-  encoder: lstm        # lstm | gru | mlp (components/encoders.py)
-  hidden: ${body.encoder_hidden}
-  embed_dim: ${body.embed_dim}
+  encoder: lstm        # lstm | gru | mlp | transformer, {name: gru, ...} or {_target_: my.Seq} (components/registry.py)
+  decoder: lstm        # the same choices
+  hidden: 32           # set by the body preset
+  embed_dim: 16
   normalize_obs: true  # fit the encoder's fixed observation normaliser on the first training batch
 
 sen:
@@ -77,15 +79,18 @@ test:
   repeats: 5
   seed: 1000
   defects: null        # null: env.defect; or a list of defects, one table each ("runs" in results.json)
-  detector: iforest    # the detector of the paper loop (InterSAD-T's is chosen on the proxy; DDPG: iforest)
+  detector: iforest    # the paper loop's: a short name, {name: iforest, n_estimators: 300} or {_target_: ...}
+                       # (InterSAD-T's is chosen on the proxy among proxy.detectors; DDPG's: baselines.ddpg_detector)
   feature: state       # state | trajectory (InterSAD-T's open-loop probe has no encoder to embed with)
 
 baselines:
-  random: true         # RS-iForest / RS-LOF / RS-OCSVM (shared and per-system random probing), RS-selected
+  random: true         # RS-<detector> for each of baselines.detectors (shared and per-system random probing), RS-selected
+  detectors: [iforest, lof, ocsvm]  # the random-probing baselines' detectors
   paper_loop: true     # InterSAD-T (paper loop): the paper's SEN training, and its ablations
   ablations: [sen, erm]  # the paper loop w/o SEN and w/o ERM too ([] for none)
   ddpg: true
-  ddpg_iterations: ${body.ddpg_iterations}  # B*T frames each
+  ddpg_detector: iforest
+  ddpg_iterations: 60  # B*T frames each
   ddpg_updates: 100    # gradient steps per iteration (Lillicrap's one per frame is ~10x slower here)
   ddpg_checkpoint_every: 10  # DDPG iterations between checkpoints (a killed run resumes from the last)
 

@@ -5,7 +5,7 @@ env:
   name: cheetah_reward
   kind: fleet
   body: cheetah
-  reward_anomaly: scale   # scale (RewardScale) | bias (RewardBias)
+  reward_anomaly: scale   # scale (RewardScale) | bias (RewardBias) (components/registry.py), or {_target_: ...}
   obs_noise: 0.02
   horizon: 10
   explore_std: 0.1

@@ -1,6 +1,7 @@
 # The built-in synthetic users (components/users/synthetic.py): no files needed.
 name: synthetic
 kind: users
+simulator: synthetic   # components/registry.py USERS, or {_target_: my.UsersEnv}
 weights_dir: null
 obs_noise: 0.0
 horizon: 10

@@ -1,6 +1,7 @@
 # VirtualTaobao (Shi et al., AAAI 2019): env.weights_dir=DIR holding its three model files.
 name: virtualtaobao
 kind: users
+simulator: virtualtaobao   # components/registry.py USERS, or {_target_: my.UsersEnv}
 weights_dir: ???
 obs_noise: 0.0
 horizon: 10

@@ -1,2 +1,2 @@
 # @package _global_
-# The full protocol: the values of intersad_t.yaml and the body preset, unchanged.
+# The full protocol: the values of config.yaml and of the body preset, unchanged.

@@ -4,7 +4,7 @@ A body is an MJCF model (as an editable ``mujoco.MjSpec``) plus its task semanti
 batch: an observation and a reward computed from the arrays that native stepping returns (state
 and ``sensordata`` of n systems at once, wrapped in a ``Readout``), a control step, and the two
 reset distributions a fleet can draw from ("paper" and "dm_control"). Concrete bodies live in
-``components/bodies.py``; defects (how one system differs) in ``intersad/defects.py``.
+``components/bodies.py``; defects (how one system differs) in ``intersad/spec_edits.py``.
 
 This module must not step physics, hold systems, or know about TorchRL.
 """

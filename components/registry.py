@@ -1,0 +1,263 @@
+"""Every swappable part by name: the one place where a config's short names become objects.
+
+A config gives a part as
+
+- a short name: ``model.encoder: gru``, ``test.detector: lof``, ``env.body: walker``;
+- a short name with arguments: ``test.detector: {name: iforest, n_estimators: 300}``;
+- Hydra's ``_target_`` with arguments, for a part of the user's own:
+  ``test.detector: {_target_: pyod.models.ecod.ECOD, contamination: 0.05}`` (``hydra.utils.instantiate``).
+
+``build(part, value, **context)`` makes the object. The context is what only the recipe knows
+(an encoder's ``obs_dim``, ``action_dim``...); it is passed to a ``_target_`` too, so a class of
+the user's own takes the same arguments as the shipped ones (``CONTEXT`` lists them per part).
+``rule(part)`` is the config rule (``intersad/config.py``) that refuses an unknown name, an argument
+the part does not take or a ``_target_`` that does not import, before anything trains.
+
+Bodies and defects accept more: a body may be the path of an MJCF file
+(``components.bodies.mjcf_body``), a defect a list of edits (``intersad.spec_edits.defect_from_config``);
+``make_fleet`` builds a fleet from an ``env`` config section.
+
+The framework (``intersad/``) takes built objects only: it never imports this package.
+"""
+
+from __future__ import annotations
+
+import importlib
+import inspect
+import os
+from typing import Any, Callable, Mapping
+
+from omegaconf import DictConfig, ListConfig, OmegaConf
+
+from components import bodies, defects, detectors, encoders, policies, users
+from intersad import fleet as fleets
+from intersad.anomalies import RewardBias, RewardScale
+from intersad.body_contract import Body
+from intersad.spec_edits import Defect, DefectError, as_defect
+
+BODIES: dict[str, Body] = {b.name: b for b in (bodies.CHEETAH, bodies.WALKER, bodies.HOPPER, bodies.QUADRUPED,
+                                                bodies.ANT)}
+#: body -> the defect its test fleets carry unless ``env.defect`` says otherwise
+DEFAULT_DEFECT: dict[str, str] = {"cheetah": "thick_cheetah", "walker": "thick_walker", "hopper": "thick_hopper",
+                                  "quadruped": "thick_quadruped", "ant": "thick_ant"}
+#: the unseen-defect set (``components/defects.py``): name -> (body, defect)
+UNSEEN_DEFECTS: dict[str, tuple[str, Defect]] = {d.name: (body, d) for body, d in defects.UNSEEN}
+DEFECTS: dict[str, Defect] = {**{d.name: d for d in defects.THICK}, **{n: d for n, (_, d) in UNSEEN_DEFECTS.items()}}
+
+#: name -> a class, or "module:Class" for an optional package's (imported when used)
+DETECTORS: dict[str, type | str] = {
+    "iforest": detectors.IForest, "lof": detectors.LOF, "ocsvm": detectors.OCSVM,
+    # PyOD, with pip install -e ".[pyod]"
+    "ecod": "pyod.models.ecod:ECOD", "copod": "pyod.models.copod:COPOD", "hbos": "pyod.models.hbos:HBOS",
+    "knn": "pyod.models.knn:KNN", "pca": "pyod.models.pca:PCA", "deepsvdd": detectors.DeepSVDD,
+}
+#: how a detector's rows are named in the tables ("RS-iForest"); a detector not listed: its class name
+DETECTOR_LABELS = {"iforest": "iForest", "lof": "LOF", "ocsvm": "OCSVM", "ecod": "ECOD", "copod": "COPOD",
+                   "hbos": "HBOS", "knn": "KNN", "pca": "PCA", "deepsvdd": "DeepSVDD"}
+#: sequence models of encoders and decoders
+ENCODERS: dict[str, type] = {"lstm": encoders.LSTMSeq, "gru": encoders.GRUSeq, "mlp": encoders.MLPSeq,
+                             "transformer": encoders.TransformerSeq}
+POLICIES: dict[str, Callable] = {"mlp": policies.make_policy}
+REWARD_ANOMALIES: dict[str, type] = {"scale": RewardScale, "bias": RewardBias}
+USERS: dict[str, type] = {"synthetic": users.SyntheticUsersEnv, "virtualtaobao": users.VirtualTaobaoEnv}
+
+# part -> (short names, how a short name's object is made from (entry, context, arguments))
+_PARTS: dict[str, tuple[Mapping, Callable]] = {
+    "detector": (DETECTORS, lambda entry, args, kw: _import(entry)(*args, **kw)),
+    "encoder": (ENCODERS, lambda entry, args, kw: encoders.make_encoder(entry, *args, **kw)),
+    "decoder": (ENCODERS, lambda entry, args, kw: encoders.make_decoder(entry, *args, **kw)),
+    "policy": (POLICIES, lambda entry, args, kw: entry(*args, **{**kw, "hidden": tuple(kw.get("hidden", (400, 300)))})),
+    "reward_anomaly": (REWARD_ANOMALIES, lambda entry, args, kw: entry(*args, **kw)),
+    "users": (USERS, lambda entry, args, kw: users.make_users(entry, *args, **kw)),
+}
+#: the arguments the recipes pass at build time (by keyword, reward anomalies by position), which a
+#: ``_target_`` receives as well
+CONTEXT = {
+    "detector": (),
+    "encoder": ("obs_dim", "action_dim", "hidden", "embed_dim", "horizon"),
+    "decoder": ("obs_dim", "action_dim", "hidden", "embed_dim", "horizon", "target"),
+    "policy": ("obs_dim", "action_dim"),
+    "reward_anomaly": ("anomalous", "strength"),
+    "users": ("num_users", "anomaly_ratio", "fake_click_ratio", "num_probe", "horizon", "seed", "weights_dir",
+              "obs_noise"),
+}
+_SIGNATURE_OF = {  # what a short name's arguments bind to, for the config rule
+    "encoder": lambda entry: entry, "decoder": lambda entry: entry,
+    "users": lambda entry: entry, "policy": lambda entry: entry,
+}
+
+
+def _import(entry):
+    if not isinstance(entry, str):
+        return entry
+    module, name = entry.split(":")
+    try:
+        return getattr(importlib.import_module(module), name)
+    except ImportError as e:
+        package = module.split(".")[0]
+        raise ImportError(f"{name} needs the optional package {package!r}: pip install -e \".[{package}]\" "
+                          f"({e})") from None
+
+
+def _plain(value):
+    return OmegaConf.to_container(value, resolve=True) if isinstance(value, (DictConfig, ListConfig)) else value
+
+
+def _split(part: str, value) -> tuple[str | None, dict]:
+    """(short name or None for a ``_target_``, arguments) of a part's config value."""
+    value = _plain(value)
+    if isinstance(value, str):
+        return value, {}
+    if isinstance(value, Mapping) and ("name" in value) != ("_target_" in value):
+        kw = dict(value)
+        return kw.pop("name", None), kw
+    raise ValueError(f"a {part} is a short name, {{name: NAME, ...arguments}} or {{_target_: module.Class, ...}}")
+
+
+def build(part: str, value, *args, **context) -> Any:
+    """The ``part`` ("detector", "encoder", ...) that the config ``value`` describes, given what the
+    recipe knows (``args``, ``context``: see ``CONTEXT``)."""
+    names, make = _PARTS[part]
+    name, kw = _split(part, value)
+    if name is None:
+        from hydra.utils import instantiate
+
+        return instantiate(kw, *args, _convert_="all", **context)
+    if name not in names:
+        raise KeyError(f"unknown {part} {name!r}; short names: {sorted(names)}, or {{_target_: module.Class}}")
+    return make(names[name], args, {**kw, **context})
+
+
+def key(value) -> str:
+    """A part's name in a run's records: its short name, or its ``_target_``."""
+    name, kw = _split("detector", value)
+    return kw["_target_"] if name is None else name
+
+
+def detectors(values) -> dict:
+    """``{key: detector}`` of a list of detector config values (``proxy.detectors``); keys must differ."""
+    out = {key(v): build("detector", v) for v in values}
+    if len(out) != len(values):
+        raise ValueError(f"detectors {[key(v) for v in values]}: each may appear once")
+    return out
+
+
+def label(value) -> str:
+    """How a detector's rows are named: ``DETECTOR_LABELS``, else the class name (``ECOD``)."""
+    name, kw = _split("detector", value)
+    if name is not None:
+        return DETECTOR_LABELS.get(name, name)
+    return kw["_target_"].rsplit(".", 1)[-1]
+
+
+def rule(part: str, many: bool = False, min_len: int = 1):
+    """The config rule of a ``part`` key (a list of them with ``many``): names known, arguments accepted."""
+
+    def one(value):
+        try:
+            name, kw = _split(part, value)
+        except ValueError as e:
+            return str(e)
+        names = _PARTS[part][0]
+        if name is None:
+            target = kw.pop("_target_")
+            try:
+                from hydra._internal.utils import _locate
+
+                target = _locate(target)
+            except Exception as e:  # ImportError or hydra's own, for a path that names nothing
+                return f"_target_ {target!r} does not import: {' '.join(str(e).split())[:200]}"
+        elif name not in names:
+            return f"unknown {part} {name!r}; short names: {sorted(names)}, or {{_target_: module.Class, ...}}"
+        else:
+            try:
+                target = _SIGNATURE_OF.get(part, _import)(names[name])
+            except ImportError as e:
+                return str(e)
+        return _binds(target, kw, CONTEXT[part])
+
+    def check(value):
+        if not many:
+            return one(value)
+        if not isinstance(value, (list, tuple)) or len(value) < min_len:
+            return f"must be a list of at least {min_len} {part}(s)"
+        for i, v in enumerate(value):
+            problem = one(v)
+            if problem:
+                return f"entry {i}: {problem}"
+    return check
+
+
+def _binds(target, kw: dict, context: tuple[str, ...]) -> str | None:
+    try:
+        signature = inspect.signature(target)
+    except (TypeError, ValueError):  # a builtin without a signature: it will tell at build time
+        return None
+    try:
+        signature.bind_partial(**{k: None for k in kw})
+    except TypeError as e:
+        accepts = [p for p in signature.parameters if p not in context and p != "self"]
+        return f"{e}; it takes {accepts}"
+    return None
+
+
+def part_rules() -> dict:
+    """The config rules of the parts both recipes read."""
+    return {"policy": rule("policy"), "model.encoder": rule("encoder"), "model.decoder": rule("decoder"),
+            "test.detector": rule("detector"), "baselines.detectors": rule("detector", many=True)}
+
+
+# ---------------------------------------------------------------------------- bodies, defects, fleets
+def body(value) -> Body:
+    """A shipped body's name, the path of an MJCF file, ``{path: FILE, sensors: [...], reward_sensor: ...}``
+    (``components.bodies.mjcf_body``), or a ``Body``."""
+    value = _plain(value)
+    if isinstance(value, Body):
+        return value
+    if isinstance(value, Mapping):
+        kw = dict(value)
+        kw["sensors"] = tuple(kw.get("sensors") or ())
+        return bodies.mjcf_body(kw.pop("path"), **kw)
+    if isinstance(value, str) and value in BODIES:
+        return BODIES[value]
+    if isinstance(value, str) and (value.endswith(".xml") or os.path.sep in value):
+        return bodies.mjcf_body(value)
+    raise ValueError(f"unknown body {value!r} (field 'body'); shipped: {sorted(BODIES)}, or the path of an MJCF "
+                     f"file (.xml)")
+
+
+def body_rule(value) -> str | None:
+    """The config rule of ``env.body``: a body ``body`` can build."""
+    try:
+        body(value)
+    except (ValueError, FileNotFoundError, KeyError, TypeError) as e:
+        return str(e)
+
+
+def defect(value, body_name: str | None = None) -> Defect | None:
+    """A shipped defect's name, a list of edits / ``{name, mass, edits}`` (``defect_from_config``), a ``Defect``,
+    or None: the body's default (``DEFAULT_DEFECT``; None for a body without one)."""
+    value = _plain(value)
+    if value is None:
+        value = DEFAULT_DEFECT.get(body_name)
+    if isinstance(value, str):
+        if value not in DEFECTS:
+            raise DefectError(f"unknown defect {value!r} (field 'defect'); shipped: {sorted(DEFECTS)}, "
+                              f"or a list of edits {{kind, field, names, value|add|scale}}")
+        return DEFECTS[value]
+    return as_defect(value)
+
+
+def make_fleet(env, **kwargs) -> fleets.FleetEnv:
+    """``intersad.fleet.make_fleet`` from an ``env`` config section (``body`` and ``defect`` as above; keys
+    the fleet does not take, such as ``name`` or ``kind``, are left out), or from a body alone
+    (``make_fleet("walker", num_systems=100)``); ``kwargs`` override it."""
+    env = _plain(env)
+    env = {**(env if isinstance(env, Mapping) else {"body": env}), **kwargs}
+    the_body = body(env.pop("body"))
+    # FleetEnv.__init__: torchrl's metaclass hides the class's own signature
+    fleet_keys = inspect.signature(fleets.make_fleet).parameters.keys() | inspect.signature(
+        fleets.FleetEnv.__init__).parameters.keys()
+    settings = {k: v for k, v in env.items() if k in fleet_keys and k not in ("defect", "systems")}
+    return fleets.make_fleet(the_body, defect=defect(env.get("defect"), the_body.name), **settings)
+

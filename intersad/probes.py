@@ -1,0 +1,80 @@
+"""Open-loop probes: a fixed action sequence every system plays, and the random probes of the baselines.
+
+These are the framework's own probes: the probe search (``intersad/probe_search.py``) returns an
+``OpenLoopSequence``, the random-probing baselines (``intersad/evaluation.py``) play the other two.
+Every probe is a TensorDict module writing ``keys.ACTION``; it must not read the ``keys.SYSTEM``
+sub-tree (labels, system index).
+"""
+
+from __future__ import annotations
+
+import torch
+from tensordict import TensorDictBase
+from tensordict.nn import TensorDictModuleBase
+
+from intersad import keys
+
+
+class OpenLoopSequence(TensorDictModuleBase):
+    """A fixed action sequence ``[T, action_dim]``, played open loop by every system.
+
+    All systems receive the identical activation, so their responses differ only through the
+    systems themselves and the noise. Step t reads ``keys.STEP_COUNT``, which in the policy's input
+    is the number of steps already taken (0 at reset), shape ``[..., 1]``. The sequence is a
+    buffer: it is saved and loaded with the module's state dict.
+    """
+
+    def __init__(self, actions: torch.Tensor):
+        super().__init__()
+        actions = torch.as_tensor(actions, dtype=torch.float32)
+        if actions.ndim != 2:
+            raise ValueError(f"{type(self).__name__}: actions must be [T, action_dim], "
+                             f"got shape {tuple(actions.shape)}")
+        self.in_keys = [keys.STEP_COUNT]
+        self.out_keys = [keys.ACTION]
+        self.register_buffer("actions", actions.clone())
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        step = tensordict.get(keys.STEP_COUNT)[..., 0]
+        T = self.actions.shape[0]
+        if (step < 0).any() or (step >= T).any():
+            raise IndexError(f"{type(self).__name__}: step_count {step.max().item()} "
+                             f"outside the sequence of length T={T}")
+        tensordict.set(keys.ACTION, self.actions[step])
+        return tensordict
+
+
+class SharedRandomSequence(OpenLoopSequence):
+    """One uniform random action sequence ``[T, action_dim]`` (seeded), played open loop by every
+    system: the random-probing baseline (RS-*)."""
+
+    def __init__(self, T: int, action_dim: int, seed: int = 0, low: float | torch.Tensor = -1.0,
+                 high: float | torch.Tensor = 1.0):
+        generator = torch.Generator().manual_seed(int(seed))
+        low = torch.as_tensor(low, dtype=torch.float32).expand(action_dim)
+        high = torch.as_tensor(high, dtype=torch.float32).expand(action_dim)
+        super().__init__(low + (high - low) * torch.rand(int(T), action_dim, generator=generator))
+
+
+class PerSystemRandom(TensorDictModuleBase):
+    """Independent uniform random actions for every system and step (seeded).
+
+    The "independent random probing" control: each call draws fresh actions of shape
+    ``tensordict.batch_size + (action_dim,)`` from its own generator, so a run is reproducible
+    for a given seed and sequence of calls. It reads nothing from the input.
+    """
+
+    def __init__(self, action_dim: int, seed: int = 0, low: float | torch.Tensor = -1.0,
+                 high: float | torch.Tensor = 1.0):
+        super().__init__()
+        self.in_keys = []
+        self.out_keys = [keys.ACTION]
+        self.action_dim = int(action_dim)
+        self.generator = torch.Generator().manual_seed(int(seed))
+        self.register_buffer("low", torch.as_tensor(low, dtype=torch.float32).expand(action_dim).clone())
+        self.register_buffer("high", torch.as_tensor(high, dtype=torch.float32).expand(action_dim).clone())
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        u = torch.rand(*tensordict.batch_size, self.action_dim, generator=self.generator)
+        tensordict.set(keys.ACTION, self.low + (self.high - self.low) * u.to(self.low.device))
+        return tensordict
