@@ -10,10 +10,35 @@ import os
 import uuid
 from pathlib import Path
 
-from torchrl.record.loggers import CSVLogger, WandbLogger
+from torchrl.record.loggers import CSVLogger as _TorchRLCSVLogger
+from torchrl.record.loggers import WandbLogger
+from torchrl.record.loggers.csv import CSVExperiment
 
 BACKENDS = ("wandb", "csv", "none")
 WANDB_MODES = ("offline", "online")
+
+
+CSV_HEADER = "step,value\n"
+
+
+class _HeadedCSVExperiment(CSVExperiment):
+    """torchrl's CSV experiment with a ``step,value`` header on every scalar file (``pandas.read_csv``
+    and spreadsheets read it as it is)."""
+
+    def add_scalar(self, name: str, value: float, global_step: int | None = None):
+        path = Path(self.log_dir) / "scalars" / f"{name}.csv"
+        if str(path) not in self.files and (not path.is_file() or path.stat().st_size == 0):
+            path.parent.mkdir(parents=True, exist_ok=True)
+            path.write_text(CSV_HEADER)
+        super().add_scalar(name, value, global_step)
+
+
+class CSVLogger(_TorchRLCSVLogger):
+    """torchrl's ``CSVLogger``, its files with a header."""
+
+    def _create_experiment(self) -> CSVExperiment:
+        return _HeadedCSVExperiment(str(Path(self.log_dir) / self.exp_name), video_format=self.video_format,
+                                    video_fps=self.video_fps)
 
 
 def make_logger(backend: str, run_dir: str | Path, exp_name: str, *, project: str = "intersad",
@@ -67,7 +92,7 @@ def rewind(logger, prefix: str, step: int) -> None:
     root = Path(logger.experiment.log_dir) / "scalars" / prefix
     for path in root.rglob("*.csv") if root.is_dir() else ():
         lines = path.read_text().splitlines(keepends=True)
-        kept = [line for line in lines if int(line.split(",", 1)[0]) <= step]
+        kept = [line for line in lines if line == CSV_HEADER or int(line.split(",", 1)[0]) <= step]
         if len(kept) < len(lines):
             tmp = path.with_suffix(".tmp")
             tmp.write_text("".join(kept))

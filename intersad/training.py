@@ -207,157 +207,193 @@ def train_population(
 
     Returns: each member's last-iteration metrics.
     """
-    K = len(members)
     _check_members(members, checkpointer)
-    sen, replay = members[0].sen_loss is not None, members[0].buffer is not None
-    if K == 1:
-        nets, env, policy = _Solo(members[0]), members[0].env, members[0].policy
-        checkpointer = members[0].checkpointer
-    else:
-        nets = StackedModules([{**m.modules, **({"sen_loss": m.sen_loss} if sen else {})} for m in members])
-        env, policy = PopulationFleet([m.env for m in members], nthread=nthread), StackedPolicy(nets)
-    # fused: one kernel per step instead of a few per parameter (same update, ~3x cheaper on CPU)
-    model_optim = torch.optim.Adam(nets.parameters("model_loss"), lr=schedule.lr_model, fused=True)
-    policy_optim = torch.optim.Adam(nets.parameters("policy"), lr=schedule.lr_policy, fused=True)
-    stored = list(members[0].model_loss.in_keys)  # what the buffer keeps of a trajectory: what the model reads
+    return _Loop(members, schedule, checkpointer, logger, progress, nthread, update_threads).run()
 
-    def member_batch(td, k):
-        return td if K == 1 else td[k]
 
-    # A ring buffer that wraps overwrites slots a checkpoint still needs: it is saved with its data.
-    wraps = replay and members[0].buffer.storage.max_size < schedule.iterations * members[0].env.batch_size.numel()
-    resuming = checkpointer is not None and checkpointer.exists()
-    for m in members:
-        on_disk = replay and getattr(m.buffer.storage, "scratch_dir", None) is not None
-        if m.checkpointer is not None and on_disk and (wraps or not resuming):
-            # a storage no checkpoint reads in place (a fresh start's, or one refilled from the checkpoint's
-            # copy) is a killed run's leftover: it goes, as torchrl will not write over it
-            shutil.rmtree(replay_dump_dir(m.buffer), ignore_errors=True)
-    start, best = 0, [{"score": float("inf"), "policy": None, "iteration": None} for _ in members]
-    if resuming:
-        saved = checkpointer.load()
-        states = [saved] if K == 1 else saved["members"]
-        for m, state in zip(members, states):
+class _Loop:
+    """``train_population``'s state and its parts: set up, resume, one iteration, select, save."""
+
+    def __init__(self, members, schedule, checkpointer, logger, progress, nthread, update_threads):
+        K = self.K = len(members)
+        self.members, self.schedule, self.logger, self.progress = members, schedule, logger, progress
+        self.update_threads = update_threads if K > 1 else None
+        self.sen, self.replay = members[0].sen_loss is not None, members[0].buffer is not None
+        if K == 1:
+            self.nets, self.env, self.policy = _Solo(members[0]), members[0].env, members[0].policy
+            self.checkpointer = members[0].checkpointer
+        else:
+            self.nets = StackedModules([{**m.modules, **({"sen_loss": m.sen_loss} if self.sen else {})}
+                                        for m in members])
+            self.env, self.policy = PopulationFleet([m.env for m in members], nthread=nthread), StackedPolicy(self.nets)
+            self.checkpointer = checkpointer
+        # fused: one kernel per step instead of a few per parameter (same update, ~3x cheaper on CPU)
+        self.model_optim = torch.optim.Adam(self.nets.parameters("model_loss"), lr=schedule.lr_model, fused=True)
+        self.policy_optim = torch.optim.Adam(self.nets.parameters("policy"), lr=schedule.lr_policy, fused=True)
+        self.clipped = {"model_loss": self.nets.parameters("model_loss"), "sen_loss": self.nets.parameters("policy")}
+        self.stored = list(members[0].model_loss.in_keys)  # what the buffer keeps of a trajectory: what the model reads
+        # A ring buffer that wraps overwrites slots a checkpoint still needs: it is saved with its data.
+        self.wraps = self.replay and (members[0].buffer.storage.max_size
+                                      < schedule.iterations * members[0].env.batch_size.numel())
+        self.best = [{"score": float("inf"), "policy": None, "iteration": None} for _ in members]
+        self.metrics: list[dict] = [{} for _ in members]
+
+    def member_batch(self, td, k):
+        return td if self.K == 1 else td[k]
+
+    def run(self) -> list[dict]:
+        start, saved = self.resume()
+        for m in self.members:
+            rewind(self.logger, m.name, start)  # what a killed run logged after its checkpoint is logged again
+        remaining = self.schedule.iterations - start
+        if remaining <= 0:
+            if self.K > 1:
+                _write_members(self.members, saved["members"], self.checkpointer)  # killed after the last save
+            return [{} for _ in self.members]
+        frames = self.env.batch_size.numel() * self.members[0].env.horizon
+        # The collector steps the very policy object SEN updates (same process, same device), so no
+        # weight synchronisation is needed between iterations.
+        # device given: the collector then skips a device cast of its whole tensordict on every step; every
+        # batch is one whole probe per system, so trajectory ids are not needed (and cost a copy per step)
+        collector = Collector(self.env, self.policy, frames_per_batch=frames, total_frames=frames * remaining,
+                              trust_policy=True, device=self.env.device, track_traj_ids=False)
+        if start:  # building the collector ran the policy once (exploration noise and all): back to the checkpoint's
+            torch.set_rng_state((saved if self.K == 1 else saved["members"][0])["torch_rng"])
+        label = self.members[0].name if self.K == 1 else f"{self.members[0].name} x{self.K}"
+        bar = tqdm(total=self.schedule.iterations, initial=start, desc=label, disable=not self.progress,
+                   dynamic_ncols=True)
+        try:
+            collected = iter(collector)
+            timeit.erase()
+            for iteration in range(start + 1, self.schedule.iterations + 1):
+                self.iterate(iteration, collected)
+                bar.update(1)
+                bar.set_postfix({key: f"{v:.4g}" for key, v in self.members_mean().items()}, refresh=False)
+                self.log(iteration)
+                last = iteration == self.schedule.iterations
+                if last:
+                    self.keep_selected()
+                every = self.schedule.checkpoint_every
+                if self.checkpointer is not None and (last or (every and iteration % every == 0)):
+                    self.save(iteration, last)
+        finally:
+            bar.close()
+            collector.shutdown()
+        return self.metrics
+
+    def resume(self) -> tuple[int, dict | None]:
+        """Clear a killed run's leftover storage; load the checkpoint if there is one: (its iteration, it)."""
+        resuming = self.checkpointer is not None and self.checkpointer.exists()
+        for m in self.members:
+            on_disk = self.replay and getattr(m.buffer.storage, "scratch_dir", None) is not None
+            if m.checkpointer is not None and on_disk and (self.wraps or not resuming):
+                # a storage no checkpoint reads in place (a fresh start's, or one refilled from the checkpoint's
+                # copy) is a killed run's leftover: it goes, as torchrl will not write over it
+                shutil.rmtree(replay_dump_dir(m.buffer), ignore_errors=True)
+        if not resuming:
+            return 0, None
+        saved = self.checkpointer.load()
+        states = [saved] if self.K == 1 else saved["members"]
+        for m, state in zip(self.members, states):
             m.checkpointer.apply(state, modules=m.modules, optimizers={}, env=m.env, buffer=m.buffer)
-        nets.pull()
-        nets.load_optimizer_states(model_optim, [s["optimizers"]["model"] for s in states])
-        nets.load_optimizer_states(policy_optim, [s["optimizers"]["policy"] for s in states])
-        start = saved["iteration"]
-        best = [s.get("extra", {}).get("selection", b) for s, b in zip(states, best)]
-    for m in members:
-        rewind(logger, m.name, start)  # what a killed run logged after its checkpoint is logged again
-    remaining = schedule.iterations - start
-    if remaining <= 0:
-        if K > 1:
-            _write_members(members, saved["members"], checkpointer)  # killed after the population's last save
-        return [{} for _ in members]
+        self.nets.pull()
+        self.nets.load_optimizer_states(self.model_optim, [s["optimizers"]["model"] for s in states])
+        self.nets.load_optimizer_states(self.policy_optim, [s["optimizers"]["policy"] for s in states])
+        self.best = [s.get("extra", {}).get("selection", b) for s, b in zip(states, self.best)]
+        return saved["iteration"], saved
 
-    frames = env.batch_size.numel() * members[0].env.horizon
-    # The collector steps the very policy object SEN updates (same process, same device), so no
-    # weight synchronisation is needed between iterations.
-    # device given: the collector then skips a device cast of its whole tensordict on every step; every
-    # batch is one whole probe per system, so trajectory ids are not needed (and cost a copy per step)
-    collector = Collector(env, policy, frames_per_batch=frames, total_frames=frames * remaining, trust_policy=True,
-                          device=env.device, track_traj_ids=False)
-    if start:  # building the collector ran the policy once (exploration noise and all): back to the checkpoint's RNG
-        torch.set_rng_state(states[0]["torch_rng"])
-
-    def update(name, optimizer, params, data):
-        with _threads(update_threads if K > 1 else None):
+    def update(self, name, optimizer, data):
+        with _threads(self.update_threads):
             optimizer.zero_grad(set_to_none=True)
-            loss_td = nets.call(name, data)
+            loss_td = self.nets.call(name, data)
             _loss_sum(loss_td).backward()
-            nets.clip_grad_norm_(params, schedule.grad_clip)
+            self.nets.clip_grad_norm_(self.clipped[name], self.schedule.grad_clip)  # SEN moves the policy only
             optimizer.step()
         return loss_td.detach()
 
-    def save(iteration, last):
-        nets.write_back()
+    def iterate(self, iteration: int, collected) -> None:
+        """One iteration: collect a probe of every system, update the encoder-decoder, then SEN."""
+        members, K = self.members, self.K
+        with timeit("collect"):
+            batch = next(collected)
+        batch = batch.exclude(keys.SYSTEM, (keys.NEXT, keys.SYSTEM))  # labels stay out of every loss and the buffer
+        if iteration == 1:
+            for k, m in enumerate(members):
+                if m.on_first_batch is not None:
+                    m.on_first_batch(self.member_batch(batch, k))
+            self.nets.pull()  # what on_first_batch set in a member's modules (its normaliser)
+        with timeit("model"):
+            if self.replay:
+                for k, m in enumerate(members):
+                    m.buffer.extend(self.member_batch(batch, k).select(*self.stored))
+                samples = [m.buffer.sample() for m in members]
+                model_batch = samples[0] if K == 1 else torch.stack(samples)
+            else:
+                model_batch = batch
+            model_td = self.update("model_loss", self.model_optim, model_batch)
+        sen_td, sen_active = None, self.sen and iteration > self.schedule.warmup
+        if sen_active:
+            with timeit("sen"):
+                sen_td = self.update("sen_loss", self.policy_optim, batch)
+        elif self.sen:  # warm-up: no update, but the bar still shows the embedding spread
+            with torch.no_grad():
+                sen_td = self.nets.call("sen_loss", batch)
+        reward = batch["next", keys.REWARD].reshape(K, -1).mean(1)
+        for k, m in enumerate(members):
+            self.metrics[k] = {f"{m.name}/{key}": v.reshape(K)[k].item() for td in (model_td, sen_td)
+                               if td is not None for key, v in td.items() if v.numel() == K}
+            self.metrics[k][f"{m.name}/task_reward"] = reward[k].item()
+        if sen_active and self.schedule.select_every and iteration % self.schedule.select_every == 0:
+            self.select(iteration)
+
+    def select(self, iteration: int) -> None:
+        """Label-free policy selection: remember each member's policy that scores lowest on its ``select``."""
+        if not self.members[0].select:
+            return
+        self.nets.write_back()
+        for k, m in enumerate(self.members):
+            score = float(m.select(m.policy))
+            self.metrics[k][f"{m.name}/select"] = score
+            if score < self.best[k]["score"]:
+                self.best[k] = {"score": score, "iteration": iteration,
+                                "policy": {n: v.clone() for n, v in m.policy.state_dict().items()}}
+
+    def keep_selected(self) -> None:
+        self.nets.write_back()
+        for k, m in enumerate(self.members):
+            if self.best[k]["policy"] is not None:
+                m.policy.load_state_dict(self.best[k]["policy"])
+                self.metrics[k][f"{m.name}/selected_iteration"] = self.best[k]["iteration"]
+
+    def members_mean(self) -> dict:
+        """The progress bar's numbers: each metric's mean over the members."""
+        short = [{key.rsplit("/", 1)[1]: v for key, v in d.items()} for d in self.metrics]
+        return {key: sum(d[key] for d in short) / self.K for key in short[0]}
+
+    def log(self, iteration: int) -> None:
+        if self.logger is None or iteration % self.schedule.log_every:
+            return
+        # the loop's mean seconds per phase since the last log, as torchrl's scripts log them (a
+        # population's with its first member's metrics: they are the whole population's)
+        rows = [timeit.todict(prefix=f"{self.members[0].name}/time"), *self.metrics]
+        timeit.erase()
+        for row in rows:
+            for key, value in row.items():
+                self.logger.log_scalar(key, value, step=iteration)
+
+    def save(self, iteration: int, last: bool) -> None:
+        self.nets.write_back()
         snapshots = [m.checkpointer.snapshot(
             iteration=iteration, modules=m.modules, env=m.env, buffer=m.buffer, done=last,
-            optimizers={"model": _MemberOptimizer(nets, model_optim, k),
-                        "policy": _MemberOptimizer(nets, policy_optim, k)},
-            extra={"selection": best[k]}, replay_data=wraps) for k, m in enumerate(members)]
-        if K == 1:
-            atomic_save(snapshots[0], checkpointer.path)
+            optimizers={"model": _MemberOptimizer(self.nets, self.model_optim, k),
+                        "policy": _MemberOptimizer(self.nets, self.policy_optim, k)},
+            extra={"selection": self.best[k]}, replay_data=self.wraps) for k, m in enumerate(self.members)]
+        if self.K == 1:
+            atomic_save(snapshots[0], self.checkpointer.path)
             return
-        atomic_save({**snapshots[0], "modules": {}, "state_dicts": {}, "members": snapshots}, checkpointer.path)
+        atomic_save({**snapshots[0], "modules": {}, "state_dicts": {}, "members": snapshots}, self.checkpointer.path)
         if last:
-            _write_members(members, snapshots, checkpointer)
-
-    model_params, policy_params = nets.parameters("model_loss"), nets.parameters("policy")
-    label = members[0].name if K == 1 else f"{members[0].name} x{K}"
-    bar = tqdm(total=schedule.iterations, initial=start, desc=label, disable=not progress, dynamic_ncols=True)
-    metrics: list[dict] = [{} for _ in members]
-    try:
-        collected = iter(collector)
-        timeit.erase()
-        for iteration in range(start + 1, schedule.iterations + 1):
-            with timeit("collect"):
-                batch = next(collected)
-            batch = batch.exclude(keys.SYSTEM, (keys.NEXT, keys.SYSTEM))  # labels stay out of every loss and the buffer
-            if iteration == 1:
-                for k, m in enumerate(members):
-                    if m.on_first_batch is not None:
-                        m.on_first_batch(member_batch(batch, k))
-                nets.pull()  # what on_first_batch set in a member's modules (its normaliser)
-            with timeit("model"):
-                if replay:
-                    for k, m in enumerate(members):
-                        m.buffer.extend(member_batch(batch, k).select(*stored))
-                    samples = [m.buffer.sample() for m in members]
-                    model_batch = samples[0] if K == 1 else torch.stack(samples)
-                else:
-                    model_batch = batch
-                model_td = update("model_loss", model_optim, model_params, model_batch)
-            sen_td, sen_active = None, sen and iteration > schedule.warmup
-            if sen_active:
-                with timeit("sen"):
-                    sen_td = update("sen_loss", policy_optim, policy_params, batch)
-            elif sen:  # warm-up: no update, but the bar still shows the embedding spread
-                with torch.no_grad():
-                    sen_td = nets.call("sen_loss", batch)
-
-            reward = batch["next", keys.REWARD].reshape(K, -1).mean(1)
-            for k, m in enumerate(members):
-                metrics[k] = {f"{m.name}/{key}": v.reshape(K)[k].item()
-                              for td in (model_td, sen_td) if td is not None for key, v in td.items() if v.numel() == K}
-                metrics[k][f"{m.name}/task_reward"] = reward[k].item()
-            if sen_active and schedule.select_every and iteration % schedule.select_every == 0 and members[0].select:
-                nets.write_back()
-                for k, m in enumerate(members):
-                    score = float(m.select(m.policy))
-                    metrics[k][f"{m.name}/select"] = score
-                    if score < best[k]["score"]:
-                        best[k] = {"score": score, "iteration": iteration,
-                                   "policy": {n: v.clone() for n, v in m.policy.state_dict().items()}}
-            bar.update(1)
-            short = [{key.rsplit("/", 1)[1]: v for key, v in d.items()} for d in metrics]
-            shown = {key: sum(d[key] for d in short) / K for key in short[0]}  # the members' mean
-            bar.set_postfix({key: f"{v:.4g}" for key, v in shown.items()}, refresh=False)
-            if logger is not None and iteration % schedule.log_every == 0:
-                # the loop's mean seconds per phase since the last log, as torchrl's scripts log them (a
-                # population's with its first member's metrics: they are the whole population's)
-                rows = [timeit.todict(prefix=f"{members[0].name}/time"), *metrics]
-                timeit.erase()
-                for row in rows:
-                    for key, value in row.items():
-                        logger.log_scalar(key, value, step=iteration)
-            last = iteration == schedule.iterations
-            if last:
-                nets.write_back()
-                for k, m in enumerate(members):
-                    if best[k]["policy"] is not None:
-                        m.policy.load_state_dict(best[k]["policy"])
-                        metrics[k][f"{m.name}/selected_iteration"] = best[k]["iteration"]
-            if checkpointer is not None and (
-                last or (schedule.checkpoint_every and iteration % schedule.checkpoint_every == 0)
-            ):
-                save(iteration, last)
-    finally:
-        bar.close()
-        collector.shutdown()
-    return metrics
+            _write_members(self.members, snapshots, self.checkpointer)
 
 
 @contextmanager

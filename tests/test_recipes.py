@@ -67,6 +67,9 @@ def test_intersad_t_smoke(tmp_path):
     assert (scalars / "InterSAD-T w-o SEN" / "seed3" / "loss_reconstruction.csv").exists()
     assert (scalars / "DDPG" / "seed0" / "return.csv").exists() and not (scalars / "InterSAD-T w").exists()
     assert (scalars / "eval" / "InterSAD-T w-o ERM" / "roc_auc_mean.csv").exists()
+    for path in scalars.rglob("*.csv"):  # each a table with its header once, then (step, value) rows
+        header, *rows = path.read_text().splitlines()
+        assert header == "step,value" and rows and all(len(r.split(",")) == 2 and r[0].isdigit() for r in rows), path
     assert results["config"]["body"]["name"] == "cheetah"
     assert "| InterSAD-T |" in proc.stdout  # the markdown table is printed
     assert (tmp_path / "roc.png").stat().st_size > 0
@@ -167,6 +170,20 @@ def test_unknown_logger_backend_is_named():
 
     with pytest.raises(ValueError, match="logger.backend='tensorbored'"):
         make_logger("tensorbored", "/tmp", "x")
+
+
+def test_csv_logs_have_a_header_that_a_resume_keeps(tmp_path):
+    from intersad.tracking import make_logger, rewind
+
+    logger = make_logger("csv", tmp_path, "x")
+    for step in range(5):
+        logger.log_scalar("m/seed0/loss", step / 10, step=step)
+    path = next(tmp_path.rglob("loss.csv"))
+    rewind(logger, "m", 2)
+    assert path.read_text() == "step,value\n0,0.0\n1,0.1\n2,0.2\n"
+    again = make_logger("csv", tmp_path, "x")  # a resumed run appends, no second header
+    again.log_scalar("m/seed0/loss", 0.3, step=3)
+    assert path.read_text().splitlines()[1:] == ["0,0.0", "1,0.1", "2,0.2", "3,0.3"]
 
 
 @pytest.mark.slow
