@@ -27,12 +27,15 @@ import inspect
 import os
 from typing import Any, Callable, Mapping
 
+import numpy as np
+import torch
 from omegaconf import DictConfig, ListConfig, OmegaConf
 
 from components import bodies, defects, detectors, encoders, policies, users
 from intersad import fleet as fleets
 from intersad.anomalies import RewardBias, RewardScale
 from intersad.body_contract import Body
+from intersad.detectors import seeded
 from intersad.spec_edits import Defect, DefectError, as_defect
 
 BODIES: dict[str, Body] = {b.name: b for b in (bodies.CHEETAH, bodies.WALKER, bodies.HOPPER, bodies.QUADRUPED,
@@ -174,7 +177,7 @@ def rule(part: str, many: bool = False, min_len: int = 1):
                 target = _SIGNATURE_OF.get(part, _import)(names[name])
             except ImportError as e:
                 return str(e)
-        return _binds(target, kw, CONTEXT[part])
+        return _binds(target, kw, CONTEXT[part]) or _dry_build(part, value)
 
     def check(value):
         if not many:
@@ -186,6 +189,31 @@ def rule(part: str, many: bool = False, min_len: int = 1):
             if problem:
                 return f"entry {i}: {problem}"
     return check
+
+
+# what a dry build of a part gets: small made-up sizes (an argument of the wrong kind fails on them too)
+_DRY_CONTEXT = {"encoder": dict(obs_dim=3, action_dim=2, hidden=4, embed_dim=2, horizon=3),
+                "decoder": dict(obs_dim=3, action_dim=2, hidden=4, embed_dim=2, horizon=3),
+                "policy": dict(obs_dim=3, action_dim=2)}
+
+
+def _dry_build(part: str, value) -> str | None:
+    """Build the part once (a detector: and fit it on 40 made-up rows), leaving every global RNG as it was:
+    an argument of the wrong type or value fails here, not after hours of training."""
+    if part not in _DRY_CONTEXT and part != "detector":
+        return None  # user simulators load model files, reward anomalies need a fleet: built with their fleet
+    state = np.random.get_state()
+    try:
+        with torch.random.fork_rng():
+            if part == "detector":
+                seeded(build(part, value), 0).fit(np.random.default_rng(0).normal(size=(40, 3)))
+            else:
+                build(part, value, **_DRY_CONTEXT[part])
+    except Exception as e:  # whatever the part raises, said in one line
+        return f"{'cannot fit' if part == 'detector' else 'cannot build'} it: {' '.join(str(e).split())[:300]}"
+    finally:
+        np.random.set_state(state)
+    return None
 
 
 def _binds(target, kw: dict, context: tuple[str, ...]) -> str | None:

@@ -70,6 +70,9 @@ BAD = [
     ("intersad_t", "test.detector=bogus", "test.detector=bogus: unknown detector 'bogus'; short names: ['copod'"),
     ("intersad_t", "test.detector={name:iforest,trees:5}", "test.detector={name: iforest, trees: 5}: got an"),
     ("intersad_t", "test.detector={_target_:no.Such}", "test.detector={_target_: no.Such}: _target_ 'no.Such'"),
+    ("intersad_t", "test.detector={name:iforest,n_estimators:-3}", "test.detector={name: iforest, n_estimators: -3}:"
+                                                                   " cannot fit it: The 'n_estimators' parameter"),
+    ("intersad_t", "model.encoder={name:mlp,depth:deep}", "model.encoder={name: mlp, depth: deep}: cannot build it"),
     ("intersad_t", "baselines.detectors=[iforest,knm]", "baselines.detectors=[iforest, knm]: entry 1: unknown"),
     ("intersad_t", "env.body=octopus", "env.body=octopus: unknown body 'octopus' (field 'body'); shipped: ['ant'"),
     ("intersad_t", "env.body=/no/robot.xml", "env.body=/no/robot.xml: body '/no/robot.xml': no such MJCF file"),

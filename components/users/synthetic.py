@@ -54,7 +54,8 @@ class SyntheticUsersEnv(users_env.UsersEnv):
         satiation, recovery, drift: the interest shift between pages (module docstring).
         labels: bool ``[N]`` ground truth (default: all normal; a ``reward_anomaly`` ORs in its own).
         seed: seeds the clicks, interest drift and the base class's slot draws and noise.
-        num_probe, horizon, obs_noise, device, reward_anomaly: see ``SystemsEnv``.
+        num_probe, horizon, obs_noise, device, reward_anomaly: see ``SystemsEnv`` (these, ``labels``
+            and ``seed`` are keywords for ``UsersEnv``).
     """
 
     def __init__(
@@ -70,13 +71,7 @@ class SyntheticUsersEnv(users_env.UsersEnv):
         satiation: float = 0.3,
         recovery: float = 0.3,
         drift: float = 0.02,
-        labels: torch.Tensor | None = None,
-        num_probe: int | None = None,
-        horizon: int = 10,
-        obs_noise: float = 0.0,
-        seed: int | None = 0,
-        device: str = "cpu",
-        reward_anomaly=None,
+        **fleet,
     ):
         for name, value in (("preference_noise", preference_noise), ("satiation", satiation), ("drift", drift)):
             if not value >= 0:
@@ -88,8 +83,7 @@ class SyntheticUsersEnv(users_env.UsersEnv):
             raise ValueError(f"recovery={recovery} must be in [0, 1]")
         if not math.isfinite(click_threshold):
             raise ValueError(f"click_threshold={click_threshold} must be finite")
-        super().__init__(num_users, labels=labels, num_probe=num_probe, horizon=horizon, obs_noise=obs_noise,
-                         seed=seed, device=device, reward_anomaly=reward_anomaly)
+        super().__init__(num_users, **fleet)
         self.click_threshold = float(click_threshold)
         self.click_step = float(click_step)
         self.click_noise = float(click_noise)

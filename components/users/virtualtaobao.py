@@ -94,7 +94,8 @@ class VirtualTaobaoEnv(users_env.UsersEnv):
             ``user_seed`` and ``num_users`` hold the same users.
         labels: bool ``[N]`` ground truth (default: all normal; a ``reward_anomaly`` ORs in its own).
         seed: seeds the responses (clicks) and the base class's slot draws and noise.
-        num_probe, horizon, obs_noise, device, reward_anomaly: see ``SystemsEnv``.
+        num_probe, horizon, obs_noise, device, reward_anomaly: see ``SystemsEnv`` (these, ``labels``
+            and ``seed`` are keywords for ``UsersEnv``).
 
     Observation ``[B, 91]``: profile (88), last clicks a, last second response b, page count.
     Action ``[B, 27]`` in [-1, 1]. Reward: clicks on the page, 0..10.
@@ -106,17 +107,10 @@ class VirtualTaobaoEnv(users_env.UsersEnv):
         num_users: int,
         *,
         user_seed: int = 0,
-        labels: torch.Tensor | None = None,
-        num_probe: int | None = None,
-        horizon: int = 10,
-        obs_noise: float = 0.0,
-        seed: int | None = 0,
-        device: str = "cpu",
-        reward_anomaly=None,
+        **fleet,
     ):
         models = load_models(weights_dir)
-        super().__init__(num_users, labels=labels, num_probe=num_probe, horizon=horizon, obs_noise=obs_noise,
-                         seed=seed, device=device, reward_anomaly=reward_anomaly)
+        super().__init__(num_users, **fleet)
         self.response_model = models["action_model.pt"]
         gen = users_env.generator(user_seed, "virtualtaobao/users")
         with torch.no_grad():
