@@ -33,7 +33,7 @@ from omegaconf import DictConfig, ListConfig, OmegaConf
 
 from components import bodies, defects, detectors, encoders, policies, users
 from intersad import fleet as fleets
-from intersad.anomalies import RewardBias, RewardScale
+from intersad.anomalies import RewardBias, RewardScale, choose_anomalous
 from intersad.body_contract import Body
 from intersad.detectors import seeded
 from intersad.spec_edits import Defect, DefectError, as_defect
@@ -289,3 +289,21 @@ def make_fleet(env, **kwargs) -> fleets.FleetEnv:
     settings = {k: v for k, v in env.items() if k in fleet_keys and k not in ("defect", "systems")}
     return fleets.make_fleet(the_body, defect=defect(env.get("defect"), the_body.name), **settings)
 
+
+
+def make_systems(env, *, num_systems: int, anomaly_ratio: float, seed: int, strength: float | None = None,
+                 num_probe: int | None = None):
+    """Any recipe's fleet from its ``env`` section: users who fake clicks on a share ``strength`` of
+    their items (``env.kind: users``), bodies whose reward sensor is off by ``strength``
+    (``env.reward_anomaly``), or else bodies of which ``anomaly_ratio`` carry ``env.defect``."""
+    env = _plain(env)
+    if env.get("kind") == "users":
+        return build("users", env.get("simulator", env.get("name")), num_users=num_systems, anomaly_ratio=anomaly_ratio,
+                     fake_click_ratio=strength, num_probe=num_probe, horizon=env["horizon"], seed=seed,
+                     weights_dir=env.get("weights_dir"), obs_noise=env.get("obs_noise", 0.0))
+    if env.get("reward_anomaly") is not None:
+        sensor = build("reward_anomaly", env["reward_anomaly"], choose_anomalous(num_systems, anomaly_ratio, seed=seed),
+                       strength)
+        return make_fleet(env, num_systems=num_systems, anomaly_ratio=0.0, num_probe=num_probe, seed=seed,
+                          reward_anomaly=sensor)
+    return make_fleet(env, num_systems=num_systems, anomaly_ratio=anomaly_ratio, num_probe=num_probe, seed=seed)

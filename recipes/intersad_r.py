@@ -19,7 +19,6 @@ from components import registry
 from components.registry import build, rule
 from components.rra import RRA, env_pull
 from intersad import keys
-from intersad.anomalies import choose_anomalous
 from intersad.config import (
     ConfigError,
     batch_fits_fleet,
@@ -71,14 +70,8 @@ def main(cfg: DictConfig) -> None:
 
     # Fleets: users who fake clicks (a = share of faked items), or robots with a miscalibrated reward sensor.
     def systems(num, anomaly_ratio, strength, seed, num_probe=None):
-        if env_cfg.kind == "users":
-            return build("users", env_cfg.simulator, num_users=num, anomaly_ratio=anomaly_ratio,
-                         fake_click_ratio=strength, num_probe=num_probe, horizon=env_cfg.horizon, seed=seed,
-                         weights_dir=env_cfg.weights_dir, obs_noise=env_cfg.obs_noise)
-        anomalous = choose_anomalous(num, anomaly_ratio, seed=seed)
-        sensor = build("reward_anomaly", env_cfg.reward_anomaly, anomalous, strength)
-        return registry.make_fleet(env_cfg, num_systems=num, anomaly_ratio=0.0, num_probe=num_probe, seed=seed,
-                                   reward_anomaly=sensor)
+        return registry.make_systems(env_cfg, num_systems=num, anomaly_ratio=anomaly_ratio, strength=strength,
+                                     seed=seed, num_probe=num_probe)
 
     def train_fleet(seed):  # normal systems only: training never sees an anomaly
         return systems(cfg.train.num_systems, 0.0, cfg.anomaly.strengths[0], seed, num_probe=cfg.train.batch_size)

@@ -5,7 +5,8 @@
     python recipes/score.py CKPT --set env.weights_dir=/data/virtualtaobao   # any stored setting
 
 Builds a fleet of the kind the checkpoint was tested on (its stored config: bodies with their
-defect, or recommender users with fake clicks), screens it (``intersad.screening.screen`` writes
+defect, users who fake clicks or bodies with a miscalibrated reward sensor, at the run's first
+anomaly strength: ``components.registry.make_systems``), screens it (``intersad.screening.screen`` writes
 scores.csv and ranking.png into ``--out``, default scores/ beside the checkpoint) and prints
 ROC-AUC / AP against the fleet's hidden labels plus the ten most anomalous systems. To screen a
 fleet of your own, use ``intersad screen``.
@@ -23,18 +24,6 @@ from components.cli import checkpoint_method
 from intersad.checkpoint import load_checkpoint
 from intersad.config import ConfigError, one_line_errors
 from intersad.screening import screen
-
-
-def make_systems(config: dict, num: int, anomaly_ratio: float, seed: int):
-    """A test fleet like the one the checkpoint's run was evaluated on."""
-    env = config["env"]
-    if "body" in env and env.get("kind", "fleet") == "fleet" and "reward_anomaly" not in env:  # InterSAD-T
-        return registry.make_fleet(env, num_systems=num, anomaly_ratio=anomaly_ratio, seed=seed)
-    if env.get("kind") == "users":
-        return registry.build("users", env.get("simulator", env["name"]), num_users=num, anomaly_ratio=anomaly_ratio,
-                              fake_click_ratio=config["anomaly"]["strengths"][0], horizon=env["horizon"], seed=seed,
-                              weights_dir=env["weights_dir"], obs_noise=env["obs_noise"])
-    raise ValueError(f"scoring a checkpoint of env.kind={env.get('kind')!r} is not supported; build its fleet yourself")
 
 
 def started_in(checkpoint: Path, run_dir: str) -> Path | None:
@@ -82,7 +71,8 @@ def main(argv=None) -> dict:
         raise ConfigError(f"--set {args.set}: {' '.join(str(e).split())}") from e
     ratio = config["test"]["anomaly_ratio"] if args.anomaly_ratio is None else args.anomaly_ratio
     try:
-        fleet = make_systems(config, args.systems, ratio, args.seed)
+        fleet = registry.make_systems(config["env"], num_systems=args.systems, anomaly_ratio=ratio, seed=args.seed,
+                                      strength=config.get("anomaly", {}).get("strengths", [None])[0])
     except FileNotFoundError as e:  # a model file of the user simulator
         raise ConfigError(f"env.weights_dir={config['env'].get('weights_dir')}: {e}") from e
     out = Path(args.checkpoint).parent / "scores" if args.out is None else Path(args.out)
