@@ -94,10 +94,11 @@ def subset(*options, min_len: int = 0) -> Rule:
     return rule
 
 
-def numbers(min_len: int = 1) -> Rule:
+def numbers(min_len: int = 1, min: float | None = None) -> Rule:
     def rule(v):
-        if not isinstance(v, (list, tuple, ListConfig)) or len(v) < min_len or not all(_is_number(x) for x in v):
-            return f"must be a list of at least {min_len} finite number(s)"
+        if (not isinstance(v, (list, tuple, ListConfig)) or len(v) < min_len or not all(_is_number(x) for x in v)
+                or (min is not None and any(x < min for x in v))):
+            return f"must be a list of at least {min_len} finite number(s)" + (f" >= {min}" if min is not None else "")
     return rule
 
 

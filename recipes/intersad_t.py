@@ -11,7 +11,7 @@ component by changing the line that builds it.
 
 import hydra
 import torch
-from omegaconf import DictConfig
+from omegaconf import DictConfig, OmegaConf
 
 from components import registry
 from components.registry import build, rule
@@ -26,6 +26,7 @@ from intersad.config import (
     integer,
     interval,
     number,
+    numbers,
     one_line_errors,
     optional,
     recipe_rules,
@@ -47,6 +48,7 @@ RULES = {
     "test.feature": choice("state", "trajectory", why="InterSAD-T's probe is an open-loop sequence, no encoder"),
     "env.mass": choice(*MASS_MODES), "env.reset": choice(*RESETS), "env.backend": choice(*BACKENDS),
     "env.horizon": integer(min=1), "env.tolerance": number(min=0, max=1, open_max=True),
+    "test.obs_noise": optional(numbers(min_len=1, min=0)), "test.embedding": boolean,
     "env.obs_noise": number(min=0), "env.control_timestep": optional(number(min=0, open_min=True)),
     "train.anomaly_ratio": number(min=0, max=1, open_max=True),
     "search.initial": integer(min=1), "search.generations": integer(min=0), "search.population": integer(min=1),
@@ -75,13 +77,14 @@ def main(cfg: DictConfig) -> None:
         return registry.make_fleet(cfg.env, num_systems=cfg.train.num_systems, anomaly_ratio=cfg.train.anomaly_ratio,
                                    num_probe=num_probe, seed=seed)
 
-    def test_fleet(seed, defect=cfg.env.defect):
-        return registry.make_fleet(cfg.env, defect=defect, num_systems=cfg.test.num_systems,
+    def test_fleet(seed, defect=cfg.env.defect, obs_noise=cfg.env.obs_noise):
+        return registry.make_fleet(cfg.env, defect=defect, obs_noise=obs_noise, num_systems=cfg.test.num_systems,
                                    anomaly_ratio=cfg.test.anomaly_ratio, seed=seed)
 
-    # The defects the test fleets carry: env.defect, or each of test.defects in turn (one table each,
-    # the probes trained once); a defect the body cannot take is refused here, before any training.
-    test_defects = list(cfg.test.defects) if cfg.test.defects else [cfg.env.defect]
+    # The test fleets' settings: env.defect and env.obs_noise, or each of test.defects x test.obs_noise
+    # (one table each, the probes trained once); a defect the body cannot take is refused here, before training.
+    test_defects = OmegaConf.to_container(cfg.test.defects) if cfg.test.defects else [cfg.env.defect]
+    test_noises = list(cfg.test.obs_noise) if cfg.test.obs_noise is not None else [cfg.env.obs_noise]
     for defect in test_defects:
         try:
             registry.make_fleet(cfg.env, defect=defect, num_systems=1, anomaly_ratio=0.0)
@@ -160,6 +163,9 @@ def main(cfg: DictConfig) -> None:
                 select=lambda p, enc=enc, fleet=select_fleet: response_spread(fleet, p, scale=enc.normalizer.scale),
             )
             methods.append(Method(variant.name, pi, detector, feature, encoder=enc, seed=seed))
+            if cfg.test.embedding:  # its encoder's embedding scored too, as the paper's RQ4 compares
+                methods.append(Method(f"{variant.name} [embedding]", pi, detector, "embedding", encoder=enc,
+                                      seed=seed, supplementary=True))
         if cfg.train.population:
             run.train_population(variant, members)
         else:
@@ -168,11 +174,13 @@ def main(cfg: DictConfig) -> None:
 
     # Evaluation: every method on the same test fleets, initial states and noise draws.
     sections = []
-    for defect in test_defects:
-        results = evaluate(methods, lambda seed: test_fleet(seed, defect), repeats=cfg.test.repeats,
+    for defect, noise in ((d, n) for d in test_defects for n in test_noises):
+        results = evaluate(methods, lambda seed: test_fleet(seed, defect, noise), repeats=cfg.test.repeats,
                            seed=cfg.test.seed, progress=run.progress)
-        sections.append(({"defect": defect} if cfg.test.defects else {}, results))
-    payload = (tables(sections[0][1], methods) if not cfg.test.defects else
+        tags = {**({"defect": defect} if cfg.test.defects else {}),
+                **({"obs_noise": noise} if cfg.test.obs_noise is not None else {})}
+        sections.append((tags, results))
+    payload = (tables(sections[0][1], methods) if not sections[0][0] else
                {"runs": [{**tags, **tables(results, methods)} for tags, results in sections]})
     run.report(sections, payload,
                title=f"InterSAD-T on {cfg.body.name}: ROC-AUC / AP over {cfg.test.repeats} test fleets",

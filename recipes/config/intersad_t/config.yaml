@@ -79,9 +79,11 @@ test:
   repeats: 5
   seed: 1000
   defects: null        # null: env.defect; or a list of defects, one table each ("runs" in results.json)
+  obs_noise: null      # null: env.obs_noise; or a list of noise levels, one table each (with defects: each pair)
   detector: iforest    # the paper loop's: a short name, {name: iforest, n_estimators: 300} or {_target_: ...}
                        # (InterSAD-T's is chosen on the proxy among proxy.detectors; DDPG's: baselines.ddpg_detector)
   feature: state       # state | trajectory (InterSAD-T's open-loop probe has no encoder to embed with)
+  embedding: false     # true: the paper loop's rows also scored on their encoder's embedding ("supplementary")
 
 baselines:
   random: true         # RS-<detector> for each of baselines.detectors (shared and per-system random probing), RS-selected
