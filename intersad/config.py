@@ -180,7 +180,7 @@ def recipe_rules(*, features) -> dict[str, Rule]:
         "train.seeds": seeds, "train.num_systems": integer(min=2), "train.batch_size": integer(min=2),
         "train.iterations": integer(min=1), "train.warmup": integer(min=0), "train.lr_model": positive,
         "train.lr_policy": positive, "train.grad_clip": positive, "train.checkpoint_every": integer(min=0),
-        "train.select_every": integer(min=0), "train.log_every": integer(min=1),
+        "train.select_every": integer(min=0), "train.log_every": integer(min=1), "train.snapshot_every": integer(min=0),
         "model.hidden": integer(min=1), "model.embed_dim": integer(min=1),
         "replay.capacity": integer(min=1), "replay.scratch_dir": optional(text),
         "test.num_systems": integer(min=2), "test.anomaly_ratio": number(min=0, max=1, open_min=True, open_max=True),

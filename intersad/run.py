@@ -55,6 +55,7 @@ def slug(name: str) -> str:
 # pick training seeds, and each seed's checkpoints live apart; `train.population` only changes float
 # rounding, and a seed started alone resumes alone.) Any other difference is refused.
 RESUME_FREE = ("seed", "train.seeds", "train.population", "run_dir", "progress", "torch_threads", "logger",
+               "train.snapshot_every",
                "replay.scratch_dir", "train.checkpoint_every", "train.log_every", "baselines.ddpg_checkpoint_every",
                "test.num_systems", "test.anomaly_ratio", "test.repeats", "test.seed", "test.defects", "test.detector",
                "baselines.random", "baselines.paper_loop", "baselines.ddpg", "baselines.ablations", "baselines.rra",
@@ -152,7 +153,7 @@ class Run:
         return TrainSchedule(
             iterations=t.iterations, warmup=t.warmup, lr_model=t.lr_model, lr_policy=t.lr_policy,
             grad_clip=t.grad_clip, checkpoint_every=t.checkpoint_every, log_every=t.log_every,
-            select_every=t.select_every,
+            select_every=t.select_every, snapshot_every=t.snapshot_every,
         )
 
     def _member(self, variant: Variant, seed: int | None, *, env, policy, model_loss, sen_loss, buffer,

@@ -49,6 +49,9 @@ class TrainSchedule:
         log_every: iterations between logger writes.
         select_every: iterations between evaluations of ``train``'s ``select`` criterion after the
             warm-up (0: keep the last policy).
+        snapshot_every: iterations between snapshots of a member's policy and encoder-decoder
+            (``snapshots/<iteration>.pt`` beside its checkpoint, iteration 0 included; 0: none), for
+            learning curves (``recipes/figures.py``); they change nothing of the training.
     """
 
     iterations: int = 4500
@@ -59,9 +62,10 @@ class TrainSchedule:
     checkpoint_every: int = 500
     log_every: int = 10
     select_every: int = 0
+    snapshot_every: int = 0
 
     def __post_init__(self):
-        for name in ("iterations", "warmup", "checkpoint_every", "log_every", "select_every"):
+        for name in ("iterations", "warmup", "checkpoint_every", "log_every", "select_every", "snapshot_every"):
             value = getattr(self, name)
             if not isinstance(value, int) or value < 0:
                 raise ValueError(f"TrainSchedule.{name} must be a non-negative int, got {value!r}")
@@ -265,11 +269,14 @@ class _Loop:
         try:
             collected = iter(collector)
             timeit.erase()
+            if start == 0:
+                self.snapshot(0)
             for iteration in range(start + 1, self.schedule.iterations + 1):
                 self.iterate(iteration, collected)
                 bar.update(1)
                 bar.set_postfix({key: f"{v:.4g}" for key, v in self.members_mean().items()}, refresh=False)
                 self.log(iteration)
+                self.snapshot(iteration)
                 last = iteration == self.schedule.iterations
                 if last:
                     self.keep_selected()
@@ -380,6 +387,17 @@ class _Loop:
         for row in rows:
             for key, value in row.items():
                 self.logger.log_scalar(key, value, step=iteration)
+
+    def snapshot(self, iteration: int) -> None:
+        """Every ``snapshot_every`` iterations: each member's policy and encoder-decoder weights, as they are."""
+        every = self.schedule.snapshot_every
+        if not every or iteration % every or self.members[0].checkpointer is None:
+            return
+        self.nets.write_back()
+        for m in self.members:
+            atomic_save({"iteration": iteration, "policy": m.policy.state_dict(),
+                         "model_loss": m.model_loss.state_dict()},
+                        m.checkpointer.directory / "snapshots" / f"{iteration:06d}.pt")
 
     def save(self, iteration: int, last: bool) -> None:
         self.nets.write_back()

@@ -1,5 +1,7 @@
 """The paper's figures and a detectability curve, one command each, their runs a Ray sweep.
 
+    python recipes/figures.py figure=rq2 body=cheetah            # embedding spread against ROC-AUC, over training
+    python recipes/figures.py figure=rq3 body=walker             # ablation learning curves (ROC-AUC, iteration)
     python recipes/figures.py figure=rq4 body=cheetah            # ROC-AUC against observation noise
     python recipes/figures.py figure=rq5_T body=cheetah          # ... against the probe length T = 1..10
     python recipes/figures.py figure=rq5_D body=cheetah          # ... against the embedding size D
@@ -9,11 +11,13 @@
 A figure is a set of ordinary ``intersad_t.py`` runs (tasks), each in ``run_dir/tasks/<name>/`` with
 its log beside it, run as Ray tasks (``intersad/sweep.py``); a figure that needs one trained probe
 only at several test settings is one run (RQ4 tests one training at every noise level, the
-detectability curve at every strength). It writes ``run_dir/<figure>.png`` and ``<figure>.json``
+detectability curve at every strength; RQ2 and RQ3 evaluate the weight snapshots of one training,
+``train.snapshot_every``, here, caching each snapshot's scores so that a killed evaluation
+resumes). It writes ``run_dir/<figure>.png`` and ``<figure>.json``
 (every point: setting, method, ROC-AUC mean and std over the test repeats and seeds). The same
 ``run_dir=`` again reruns only the tasks that did not finish, each resuming from its checkpoints;
 the figure is drawn from the tasks complete. ``recipe=[...]`` passes overrides to every task
-(``'recipe=[preset=smoke]'``, ``'recipe=[train.seeds=4]'``).
+(``'recipe=["preset=smoke"]'``, ``'recipe=["train.seeds=4"]'``: quoted, as Hydra reads ``=`` in a list).
 """
 
 import json
@@ -24,10 +28,15 @@ from pathlib import Path
 import hydra
 import matplotlib
 import mujoco
+import torch
 from omegaconf import DictConfig, OmegaConf
 
 from components import registry
+from intersad.checkpoint import load_checkpoint
 from intersad.config import ConfigError, boolean, choice, integer, numbers, one_line_errors, optional, text, validate
+from intersad.evaluation import Method, evaluate, probe
+from intersad.features import features
+from intersad.run import slug
 from intersad.sweep import Task, run_sweep
 
 matplotlib.use("Agg")
@@ -35,7 +44,8 @@ import matplotlib.pyplot as plt  # noqa: E402
 
 RECIPE = str(Path(__file__).with_name("intersad_t.py"))
 RULES = {
-    "figure": choice("rq4", "rq5_T", "rq5_D", "detectability"), "body": choice(*registry.BODIES),
+    "figure": choice("rq2", "rq3", "rq4", "rq5_T", "rq5_D", "detectability"), "body": choice(*registry.BODIES),
+    "snapshots.every": integer(min=1), "snapshots.repeats": integer(min=1), "snapshots.normal": integer(min=2),
     "run_dir": text, "progress": boolean, "ray.address": optional(text), "ray.num_cpus": optional(integer(min=1)),
     "rq4.obs_noise": numbers(min_len=2, min=0), "rq5_T.horizons": numbers(min_len=2, min=1),
     "rq5_D.embed_sizes": numbers(min_len=2, min=1), "rq5_D.horizon": integer(min=1),
@@ -67,6 +77,9 @@ def strength_defects(body: str, cfg) -> dict[str, list[tuple[float, str]]]:
 def tasks_of(cfg) -> list[tuple[str, list[str]]]:
     """The figure's recipe runs: (name, overrides)."""
     fast = ["baselines.ddpg=false", "baselines.paper_loop=false"]
+    if cfg.figure in ("rq2", "rq3"):  # one training of the paper loop and its ablations, snapshots on the way
+        return [("train", [f"train.snapshot_every={cfg.snapshots.every}", "baselines.random=false",
+                           "baselines.ddpg=false"])]
     if cfg.figure == "rq4":  # one training, every noise level at test; the paper loop's embedding scored too
         return [("noise", [f"test.obs_noise={_list(cfg.rq4.obs_noise)}", "test.embedding=true", "baselines.ddpg=false",
                            "baselines.ablations=[]"])]
@@ -90,8 +103,53 @@ def _rows(panel, x, table, task):
     return rows + [_row(panel, x, m, e, task) for m, e in table["supplementary"].items() if m.endswith("[embedding]")]
 
 
-def points_of(cfg, done: dict[str, dict]) -> list[dict]:
+def embedding_spread(fleet, policy, encoder) -> float:
+    """How differently normal systems look to the encoder under ``policy``: the across-system variance of
+    their embeddings, averaged over its coordinates (what SEN's variance form minimises)."""
+    fleet.set_seed(0)
+    return float(features(probe(fleet, policy), kind="embedding", encoder=encoder).var(0).mean())
+
+
+def snapshot_points(cfg, task: Task) -> list[dict]:
+    """RQ2 / RQ3: each weight snapshot of the task's paper loop (RQ3: and its ablations) on
+    ``snapshots.repeats`` test fleets of the run's protocol; RQ2 adds the normal systems' embedding spread."""
+    results, cache_path = task.results(), task.run_dir.parent.parent / f"{cfg.figure}_snapshots.json"
+    config, cache = results["config"], (json.loads(cache_path.read_text()) if cache_path.exists() else {})
+    env, test = config["env"], config["test"]
+    names = [m for m in results["methods"] if m.startswith("InterSAD-T") and m != "InterSAD-T"]
+    names = names[:1] if cfg.figure == "rq2" else names  # the paper loop alone, or with its ablations
+    detector = registry.build("detector", test["detector"])
+
+    def test_fleet(seed):
+        return registry.make_fleet(env, num_systems=test["num_systems"], anomaly_ratio=test["anomaly_ratio"], seed=seed)
+
+    normal = registry.make_fleet(env, num_systems=cfg.snapshots.normal, anomaly_ratio=0.0, seed=test["seed"] - 1)
+    points = []
+    for name in names:
+        for seed_dir in sorted((task.run_dir / "checkpoints" / slug(name)).glob("seed*")):
+            modules = load_checkpoint(seed_dir / "checkpoint.pt")["modules"]
+            for path in sorted((seed_dir / "snapshots").glob("*.pt")):
+                key = f"{name}|{seed_dir.name}|{path.stem}"
+                if key not in cache:
+                    snapshot = torch.load(path, weights_only=True)
+                    modules["policy"].load_state_dict(snapshot["policy"])
+                    modules["model_loss"].load_state_dict(snapshot["model_loss"])
+                    method = Method(name, modules["policy"], detector, test["feature"])
+                    entry = evaluate([method], test_fleet, repeats=cfg.snapshots.repeats, seed=test["seed"],
+                                     progress=False)[name]["summary"]
+                    cache[key] = {k: entry[k] for k in ("roc_auc_mean", "roc_auc_std", "ap_mean")}
+                    if cfg.figure == "rq2":
+                        encoder = modules["model_loss"].encoder
+                        cache[key]["spread"] = embedding_spread(normal, modules["policy"], encoder)
+                    cache_path.write_text(json.dumps(cache))
+                points.append({"panel": "", "x": int(path.stem), "method": name, **cache[key], "task": seed_dir.name})
+    return points
+
+
+def points_of(cfg, done: dict[str, dict], tasks: list[Task]) -> list[dict]:
     """Every point of the figure, from the results of the tasks complete."""
+    if cfg.figure in ("rq2", "rq3"):
+        return [p for t in tasks if t.done for p in snapshot_points(cfg, t)]
     if cfg.figure == "rq4":
         return [p for r in done.get("noise", {}).get("runs", []) for p in _rows("", r["obs_noise"], r, "noise")]
     if cfg.figure in ("rq5_T", "rq5_D"):
@@ -112,7 +170,8 @@ def crossing(xs, ys, level=0.9):
     return xs[-1] if ys and ys[-1] >= level else None
 
 
-LABELS = {"rq4": "observation noise sigma", "rq5_T": "probe length T", "rq5_D": "embedding size D = T x d"}
+LABELS = {"rq3": "training iteration", "rq4": "observation noise sigma", "rq5_T": "probe length T",
+          "rq5_D": "embedding size D = T x d"}
 
 
 def shown(cfg, points) -> list[str]:
@@ -128,6 +187,8 @@ def shown(cfg, points) -> list[str]:
 
 def plot(cfg, points, path: Path) -> dict:
     """The figure's PNG; returns, for the detectability curve, where each method reaches ROC-AUC .9."""
+    if cfg.figure == "rq2":
+        return plot_trajectory(cfg, points, path)
     panels = list(dict.fromkeys(p["panel"] for p in points)) or [""]
     fig, axes = plt.subplots(1, len(panels), figsize=(5.5 * len(panels), 4), squeeze=False)
     reaches = {}
@@ -157,6 +218,29 @@ def plot(cfg, points, path: Path) -> dict:
     return reaches
 
 
+def plot_trajectory(cfg, points, path: Path) -> dict:
+    """RQ2: ROC-AUC against the normal systems' embedding spread, one point per snapshot, in training order."""
+    fig, ax = plt.subplots(figsize=(6, 4.2))
+    for method in dict.fromkeys(p["method"] for p in points):
+        mine = sorted((p for p in points if p["method"] == method), key=lambda p: p["x"])
+        xs, ys = [p["spread"] for p in mine], [p["roc_auc_mean"] for p in mine]
+        ax.plot(xs, ys, "-", color="grey", lw=0.8, zorder=1)
+        ax.errorbar(xs, ys, yerr=[p["roc_auc_std"] for p in mine], fmt="none", ecolor="lightgrey", zorder=1)
+        dots = ax.scatter(xs, ys, c=[p["x"] for p in mine], cmap="viridis", s=22, zorder=2)
+        ax.annotate("start", (xs[0], ys[0]), fontsize=8)
+        ax.annotate("end", (xs[-1], ys[-1]), fontsize=8)
+    fig.colorbar(dots, ax=ax, label="training iteration")
+    ax.set_xscale("log")
+    ax.set_xlabel("embedding spread of normal systems (log)")
+    ax.set_ylabel("ROC-AUC")
+    ax.set_title(f"rq2 on {cfg.body}: the paper loop's training trajectory", fontsize=10)
+    ax.grid(alpha=0.3)
+    fig.tight_layout()
+    fig.savefig(path, dpi=90)
+    plt.close(fig)
+    return {}
+
+
 @hydra.main(config_path="config/figures", config_name="config", version_base=None)
 @one_line_errors
 def main(cfg: DictConfig) -> None:
@@ -167,7 +251,7 @@ def main(cfg: DictConfig) -> None:
     start = time.time()
     codes = run_sweep(tasks, address=cfg.ray.address, num_cpus=cfg.ray.num_cpus, progress=cfg.progress)
     done = {t.name: t.results() for t in tasks if t.done}
-    points = points_of(cfg, done)
+    points = points_of(cfg, done, tasks)
     reaches = plot(cfg, points, out / f"{cfg.figure}.png") if points else {}
     payload = {"figure": cfg.figure, "body": cfg.body, "points": points, "reaches_0.9": reaches,
                "tasks": {t.name: {"run_dir": str(t.run_dir), "complete": t.done} for t in tasks},

@@ -75,3 +75,29 @@ def test_the_detectability_curve_marks_where_each_method_reaches_point_nine():
     crossing = figures_module().crossing
     assert crossing([0, 5, 10], [0.5, 0.8, 1.0]) == pytest.approx(7.5)
     assert crossing([0, 5], [0.95, 1.0]) == 0 and crossing([0, 5], [0.5, 0.6]) is None
+
+
+@pytest.mark.slow
+def test_learning_curves_evaluate_one_trainings_snapshots(tmp_path):
+    snap = ["figure=rq3", "snapshots.every=5", "snapshots.repeats=2"]
+    first = make_figure(tmp_path, *snap)
+    assert first.returncode == 0, first.stderr[-3000:]
+    rq3 = json.loads((tmp_path / "rq3.json").read_text())
+    methods = {p["method"] for p in rq3["points"]}
+    curves = {m: sorted(p["x"] for p in rq3["points"] if p["method"] == m) for m in methods}
+    assert curves == {m: [0, 5, 10, 15, 20] for m in ("InterSAD-T (paper loop)", "InterSAD-T w/o SEN",
+                                                       "InterSAD-T w/o ERM")}
+    # RQ2 reads the same training (its task is done: nothing retrains) and adds each snapshot's spread
+    rq2_run = make_figure(tmp_path, "figure=rq2", "snapshots.every=5", "snapshots.repeats=2")
+    assert rq2_run.returncode == 0, rq2_run.stderr[-2000:]
+    assert (tmp_path / "tasks" / "train.log").read_text().count("results: ") == 1
+    rq2 = json.loads((tmp_path / "rq2.json").read_text())["points"]
+    assert [p["x"] for p in rq2] == [0, 5, 10, 15, 20] and all(p["spread"] >= 0 for p in rq2)
+    paper = [p for p in rq3["points"] if p["method"] == "InterSAD-T (paper loop)"]
+    assert [p["roc_auc_mean"] for p in rq2] == [p["roc_auc_mean"] for p in paper]  # the same snapshots, same fleets
+    # a killed evaluation resumes: scores already cached are kept, the missing one computed again alike
+    cache = json.loads((tmp_path / "rq3_snapshots.json").read_text())
+    dropped = sorted(cache)[3]
+    (tmp_path / "rq3_snapshots.json").write_text(json.dumps({k: v for k, v in cache.items() if k != dropped}))
+    assert make_figure(tmp_path, *snap).returncode == 0
+    assert json.loads((tmp_path / "rq3.json").read_text())["points"] == rq3["points"]

@@ -37,7 +37,7 @@ def test_selection_keeps_the_best_scoring_policy(tmp_path):
         torch.testing.assert_close(kept, value)
 
 
-def _contaminated_run(directory, iterations, relabel=None):
+def _contaminated_run(directory, iterations, relabel=None, snapshot_every=0):
     """A short training run on a fleet with 3 defective systems of 10; ``relabel(labels)`` replaces
     the labels the fleet reports (under ``keys.SYSTEM``) without touching its systems."""
     torch.manual_seed(0)
@@ -51,7 +51,7 @@ def _contaminated_run(directory, iterations, relabel=None):
     model_loss = ReconstructionLoss(enc, dec)
     buffer = make_trajectory_buffer(100, scratch_dir=directory / "replay" / "storage", batch_size=5)
     train(env=env, policy=policy, model_loss=model_loss, sen_loss=SENLoss(policy, enc), buffer=buffer,
-          schedule=TrainSchedule(iterations=iterations, warmup=1, checkpoint_every=2),
+          schedule=TrainSchedule(iterations=iterations, warmup=1, checkpoint_every=2, snapshot_every=snapshot_every),
           checkpointer=Checkpointer(directory / "ckpt", body="cheetah"), progress=False)
     return env, {**{f"policy.{k}": v for k, v in policy.state_dict().items()},
                  **{f"model.{k}": v for k, v in model_loss.state_dict().items()}}
@@ -76,6 +76,18 @@ def test_training_is_blind_to_the_labels(tmp_path):
     _, initial = _contaminated_run(tmp_path / "untrained", iterations=0)
     moved = [key for key, value in weights.items() if not torch.equal(value, initial[key])]
     assert any(k.startswith("policy.") for k in moved) and any(k.startswith("model.") for k in moved)
+
+
+def test_snapshots_record_the_weights_on_the_way_and_change_nothing(tmp_path):
+    _, plain = _contaminated_run(tmp_path / "plain", iterations=4)
+    _, weights = _contaminated_run(tmp_path / "snap", iterations=4, snapshot_every=2)
+    assert all(torch.equal(v, weights[k]) for k, v in plain.items())  # the same training
+    paths = sorted((tmp_path / "snap" / "ckpt" / "snapshots").glob("*.pt"))
+    assert [p.stem for p in paths] == ["000000", "000002", "000004"]
+    first, last = (torch.load(p, weights_only=True) for p in (paths[0], paths[-1]))
+    assert last["iteration"] == 4 and all(torch.equal(v, weights[f"policy.{k}"]) for k, v in last["policy"].items())
+    assert any(not torch.equal(v, last["policy"][k]) for k, v in first["policy"].items())  # SEN moved it
+    assert not (tmp_path / "plain" / "ckpt" / "snapshots").exists()
 
 
 def test_interrupted_training_resumes_bit_for_bit(tmp_path):

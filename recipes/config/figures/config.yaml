@@ -1,5 +1,5 @@
 # The paper's figures (RQ4, RQ5) and a detectability curve: python recipes/figures.py figure=rq4 body=cheetah
-figure: rq4            # rq4 | rq5_T | rq5_D | detectability
+figure: rq4            # rq2 | rq3 | rq4 | rq5_T | rq5_D | detectability
 body: cheetah          # any body preset of intersad_t.py
 run_dir: runs/figures/${figure}-${body}-${now:%Y%m%d-%H%M%S}  # pass run_dir=DIR again to finish a sweep
 progress: true
@@ -9,6 +9,10 @@ ray:
   address: null        # null: a local Ray instance, one task per core | auto | ray://HOST:10001 (a cluster)
   num_cpus: null       # the local instance's task slots (null: every core this process may use)
 
+snapshots:             # rq2, rq3: the paper loop's weights every `every` iterations, each on `repeats` test fleets
+  every: 100
+  repeats: 3
+  normal: 200          # rq2: the normal systems whose embedding spread is measured
 rq4:                   # ROC-AUC against the test fleets' observation noise (one training at the body's noise)
   obs_noise: [0.0, 0.02, 0.05, 0.1, 0.2]
 rq5_T:                 # ... against the probe length T (one training per T)

@@ -26,6 +26,7 @@ train:
   explore_std: ${env.explore_std}  # Gaussian noise on the training probes' actions (SEN uses the noise-free ones)
   checkpoint_every: 250
   select_every: 0    # label-free policy selection (intersad_t); not used by InterSAD-R
+  snapshot_every: 0  # iterations between weight snapshots for learning curves (0: none)
   log_every: 10
 
 policy:              # a short name and its arguments (components/registry.py POLICIES), or _target_

@@ -35,6 +35,7 @@ train:
   grad_clip: 0.1
   checkpoint_every: 500
   select_every: 100    # label-free policy selection on the training fleet (0: keep the last policy)
+  snapshot_every: 0    # iterations between weight snapshots for learning curves (recipes/figures.py; 0: none)
   log_every: 10
 
 search:              # InterSAD-T's probe: an evolution strategy over open-loop probes (intersad/probe_search.py)
