@@ -64,7 +64,7 @@ POLICIES: dict[str, Callable] = {"mlp": policies.make_policy}
 REWARD_ANOMALIES: dict[str, type] = {"scale": RewardScale, "bias": RewardBias}
 USERS: dict[str, type] = {"synthetic": users.SyntheticUsersEnv, "virtualtaobao": users.VirtualTaobaoEnv}
 
-# part -> (short names, how a short name's object is made from (entry, context, arguments))
+# part -> (short names, how a short name's entry makes the object from the build's args and keywords)
 _PARTS: dict[str, tuple[Mapping, Callable]] = {
     "detector": (DETECTORS, lambda entry, args, kw: _import(entry)(*args, **kw)),
     "encoder": (ENCODERS, lambda entry, args, kw: encoders.make_encoder(entry, *args, **kw)),
@@ -84,13 +84,10 @@ CONTEXT = {
     "users": ("num_users", "anomaly_ratio", "fake_click_ratio", "num_probe", "horizon", "seed", "weights_dir",
               "obs_noise"),
 }
-_SIGNATURE_OF = {  # what a short name's arguments bind to, for the config rule
-    "encoder": lambda entry: entry, "decoder": lambda entry: entry,
-    "users": lambda entry: entry, "policy": lambda entry: entry,
-}
 
 
 def _import(entry):
+    """A registry entry's class or function ("module:Class" imported now)."""
     if not isinstance(entry, str):
         return entry
     module, name = entry.split(":")
@@ -174,7 +171,7 @@ def rule(part: str, many: bool = False, min_len: int = 1):
             return f"unknown {part} {name!r}; short names: {sorted(names)}, or {{_target_: module.Class, ...}}"
         else:
             try:
-                target = _SIGNATURE_OF.get(part, _import)(names[name])
+                target = _import(names[name])  # what a short name's arguments bind to
             except ImportError as e:
                 return str(e)
         return _binds(target, kw, CONTEXT[part]) or _dry_build(part, value)

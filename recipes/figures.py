@@ -174,30 +174,41 @@ LABELS = {"rq3": "training iteration", "rq4": "observation noise sigma", "rq5_T"
           "rq5_D": "embedding size D = T x d"}
 
 
-def shown(cfg, points) -> list[str]:
-    """The curves drawn: every method, except the detectability figure's (InterSAD-T, RS-selected and the
-    best RS baseline over the strengths) and the per-system random rows (in the JSON)."""
-    methods = list(dict.fromkeys(p["method"] for p in points))
-    if cfg.figure != "detectability":
-        return methods
-    rs = [m for m in methods if m.startswith("RS-") and m != "RS-selected"]
-    mean = {m: sum(p["roc_auc_mean"] for p in points if p["method"] == m) for m in rs}
-    return [m for m in ("InterSAD-T", "RS-selected") if m in methods] + ([max(mean, key=mean.get)] if mean else [])
+BEST_RS = "best RS baseline (per strength)"
+
+
+def curves(cfg, points) -> dict[str, dict[str, list[dict]]]:
+    """Per panel, the curves drawn: every method but the per-system random rows (in the JSON); the
+    detectability figure draws InterSAD-T, RS-selected and, at each strength, the best of the RS rows."""
+    out = {}
+    for panel in dict.fromkeys(p["panel"] for p in points):
+        mine = [p for p in points if p["panel"] == panel]
+        methods = list(dict.fromkeys(p["method"] for p in mine))
+        if cfg.figure == "detectability":
+            rs = [p for p in mine if p["method"].startswith("RS-") and p["method"] != "RS-selected"]
+            best = [max((p for p in rs if p["x"] == x), key=lambda p: p["roc_auc_mean"])
+                    for x in sorted({p["x"] for p in rs})]
+            methods = [m for m in ("InterSAD-T", "RS-selected") if m in methods]
+            out[panel] = {m: sorted((p for p in mine if p["method"] == m), key=lambda p: p["x"]) for m in methods}
+            out[panel][BEST_RS] = best
+        else:
+            out[panel] = {m: sorted((p for p in mine if p["method"] == m), key=lambda p: p["x"]) for m in methods}
+    return out
 
 
 def plot(cfg, points, path: Path) -> dict:
     """The figure's PNG; returns, for the detectability curve, where each method reaches ROC-AUC .9."""
     if cfg.figure == "rq2":
         return plot_trajectory(cfg, points, path)
-    panels = list(dict.fromkeys(p["panel"] for p in points)) or [""]
-    fig, axes = plt.subplots(1, len(panels), figsize=(5.5 * len(panels), 4), squeeze=False)
+    drawn = curves(cfg, points)
+    fig, axes = plt.subplots(1, len(drawn), figsize=(5.5 * len(drawn), 4), squeeze=False)
     reaches = {}
-    for ax, panel in zip(axes[0], panels):
-        for method in shown(cfg, points):
-            mine = sorted((p for p in points if p["panel"] == panel and p["method"] == method), key=lambda p: p["x"])
+    for ax, (panel, lines) in zip(axes[0], drawn.items()):
+        for method, mine in lines.items():
             xs, ys = [p["x"] for p in mine], [p["roc_auc_mean"] for p in mine]
+            label = method if method != BEST_RS else f"{method}: " + ", ".join(dict.fromkeys(p["method"] for p in mine))
             line = ax.errorbar(xs, ys, yerr=[p["roc_auc_std"] for p in mine], marker="o", ms=4, capsize=3,
-                               label=method)
+                               label=label)
             if cfg.figure == "detectability":
                 at = crossing(xs, ys)
                 reaches.setdefault(panel, {})[method] = at
