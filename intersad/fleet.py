@@ -18,8 +18,10 @@ training or detectors; labels travel only under ``keys.SYSTEM`` (``SystemsEnv`` 
 from __future__ import annotations
 
 import copy
+import ctypes
 import functools
 import os
+import sys
 from typing import Sequence
 
 import mujoco
@@ -357,6 +359,15 @@ def _state_columns(model: mujoco.MjModel, spec: int,
     return np.asarray(cols, dtype=np.intp)
 
 
+def _release_freed_memory(libc=ctypes.CDLL(None) if sys.platform.startswith("linux") else None) -> None:
+    """Hand back to the OS what a freed fleet held (~0.15 MB of MjData per system). glibc keeps it
+    in a heap the next fleet's allocations do not reuse: a process that builds test fleets one
+    after another (an evaluation of 100 training snapshots) grew ~150 MB per 1000-walker fleet."""
+    trim = getattr(libc, "malloc_trim", None)
+    if trim is not None:
+        trim(0)
+
+
 class _FastBackend:
     """All probed systems in one persistent ``mujoco.batch.Batch``; task computed in batch.
 
@@ -367,6 +378,7 @@ class _FastBackend:
     """
 
     def __init__(self, body: Body, layout: Layout, models, frame_skip: int, num_probe: int, nthread: int):
+        _release_freed_memory()  # what fleets freed before this one held
         self.body, self.layout, self.models, self.frame_skip, self.nthread = body, layout, models, frame_skip, nthread
         self.models_reset = _models_without_actuation(models)
         self.batch = Batch(models[0], nsim=num_probe, nthread=nthread, persistent=True)

@@ -1,6 +1,9 @@
 """FleetEnv: fast and reference backends agree, specs, seeding, collectors, sharding, bad input, instability."""
 
+import gc
+import os
 import pickle
+import sys
 
 import mujoco
 import numpy as np
@@ -561,3 +564,20 @@ def test_shard_factories_split_the_probing_slots():
     assert [_shard(f).num_probe for f in fleet.shard_factories(4)] == [1, 1, 1, 1]
     with pytest.raises(ValueError, match="smaller than k"):
         registry.make_fleet("cheetah", num_systems=6, num_probe=1, seed=0).shard_factories(2)
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc; the fix is glibc's malloc_trim")
+def test_fleets_built_one_after_another_do_not_pile_up_memory():
+    """An evaluation builds a test fleet per repeat: what a freed fleet held must come back (glibc
+    kept ~0.15 MB per system of each, a figure's snapshot evaluation grew to 4 GB)."""
+    def rss_mb():
+        return int(open(f"/proc/{os.getpid()}/statm").read().split()[1]) * os.sysconf("SC_PAGE_SIZE") / 2**20
+
+    sizes = []
+    for seed in range(4):
+        fleet = registry.make_fleet("walker", num_systems=500, anomaly_ratio=0.1, seed=seed, nthread=1)
+        fleet.reset()
+        del fleet
+        gc.collect()
+        sizes.append(rss_mb())
+    assert sizes[-1] - sizes[0] < 30, sizes  # ~75 MB per fleet without the release
