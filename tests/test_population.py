@@ -298,7 +298,8 @@ def test_a_run_resumes_a_seed_started_alone_alone_and_trains_the_rest_as_a_popul
         "run_dir": str(tmp_path), "seed": 0, "torch_threads": 1, "progress": False,
         "logger": {"backend": "none", "project": "x", "mode": "offline"},
         "train": {"seeds": 3, "population": True, "iterations": 8, "warmup": 3, "lr_model": 1e-3,
-                  "lr_policy": 1e-3, "grad_clip": 0.1, "checkpoint_every": 4, "log_every": 1, "select_every": 2},
+                  "lr_policy": 1e-3, "grad_clip": 0.1, "checkpoint_every": 4, "log_every": 1, "select_every": 2,
+                  "snapshot_every": 0},
     })
     variant = Variant("paper")
 
