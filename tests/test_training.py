@@ -51,7 +51,8 @@ def _contaminated_run(directory, iterations, relabel=None, snapshot_every=0):
     model_loss = ReconstructionLoss(enc, dec)
     buffer = make_trajectory_buffer(100, scratch_dir=directory / "replay" / "storage", batch_size=5)
     train(env=env, policy=policy, model_loss=model_loss, sen_loss=SENLoss(policy, enc), buffer=buffer,
-          schedule=TrainSchedule(iterations=iterations, warmup=1, checkpoint_every=2, snapshot_every=snapshot_every),
+          schedule=TrainSchedule(iterations=iterations, warmup=1, checkpoint_every=2,
+                                 **({"snapshot_every": snapshot_every} if snapshot_every else {})),  # default: none
           checkpointer=Checkpointer(directory / "ckpt", body="cheetah"), progress=False)
     return env, {**{f"policy.{k}": v for k, v in policy.state_dict().items()},
                  **{f"model.{k}": v for k, v in model_loss.state_dict().items()}}
