@@ -581,3 +581,12 @@ def test_fleets_built_one_after_another_do_not_pile_up_memory():
         gc.collect()
         sizes.append(rss_mb())
     assert sizes[-1] - sizes[0] < 30, sizes  # ~75 MB per fleet without the release
+
+
+def test_systems_may_be_bodies_of_their_own_with_labels_given():
+    fleet = FleetEnv(CHEETAH, [CHEETAH, None, CHEETAH], labels=[False, True, False], seed=0)
+    assert fleet.labels.tolist() == [False, True, False] and fleet.models[0] is fleet.models[1]  # same sizes, shared
+    with pytest.raises(ValueError, match="tolerance > 0 with systems given as bodies"):
+        FleetEnv(CHEETAH, [CHEETAH, None], tolerance=0.01, tolerance_of=registry.DEFECTS["thick_cheetah"])
+    with pytest.raises(ValueError, match="labels: \\(1,\\) entries for 2 systems"):
+        FleetEnv(CHEETAH, [CHEETAH, None], labels=[True])
