@@ -73,7 +73,7 @@ def load_fleet(path: str | os.PathLike, env: dict, seed: int = 0) -> tuple[Fleet
         files = sorted(path.glob("*.xml"))
         if len(files) < 2:
             raise ConfigError(f"{path}: {len(files)} MJCF files (*.xml); a fleet to screen needs >= 2")
-        trained = OmegaConf.to_container(OmegaConf.create({"b": env["body"]}))["b"]
+        trained = env["body"]  # a name, a path, or {path, sensors, reward_sensor}: each file read alike
         options = {k: v for k, v in trained.items() if k != "path"} if isinstance(trained, dict) else {}
         body = registry.body(trained)
         systems = [registry.body({**options, "path": str(f)}) for f in files]

@@ -134,11 +134,13 @@ def key(value) -> str:
     return kw["_target_"] if name is None else name
 
 
-def detectors(values) -> dict:
-    """``{key: detector}`` of a list of detector config values (``proxy.detectors``); keys must differ."""
-    out = {key(v): build("detector", v) for v in values}
+def detectors(values, name=None) -> dict:
+    """``{name(value): detector}`` of a list of detector config values: by ``key`` (``proxy.detectors``,
+    whose choice a search records) or by ``label`` (the rows of ``baselines.detectors``); names must differ."""
+    name = name or key
+    out = {name(v): build("detector", v) for v in values}
     if len(out) != len(values):
-        raise ValueError(f"detectors {[key(v) for v in values]}: each may appear once")
+        raise ValueError(f"detectors {[name(v) for v in values]}: each may appear once")
     return out
 
 
@@ -273,6 +275,11 @@ def defect(value, body_name: str | None = None) -> Defect | None:
     return as_defect(value)
 
 
+# what make_fleet and FleetEnv take (FleetEnv.__init__: torchrl's metaclass hides the class's own signature)
+_FLEET_KEYS = (inspect.signature(fleets.make_fleet).parameters.keys()
+               | inspect.signature(fleets.FleetEnv.__init__).parameters.keys())
+
+
 def make_fleet(env, **kwargs) -> fleets.FleetEnv:
     """``intersad.fleet.make_fleet`` from an ``env`` config section (``body`` and ``defect`` as above; keys
     the fleet does not take, such as ``name`` or ``kind``, are left out), or from a body alone
@@ -280,10 +287,7 @@ def make_fleet(env, **kwargs) -> fleets.FleetEnv:
     env = _plain(env)
     env = {**(env if isinstance(env, Mapping) else {"body": env}), **kwargs}
     the_body = body(env.pop("body"))
-    # FleetEnv.__init__: torchrl's metaclass hides the class's own signature
-    fleet_keys = inspect.signature(fleets.make_fleet).parameters.keys() | inspect.signature(
-        fleets.FleetEnv.__init__).parameters.keys()
-    settings = {k: v for k, v in env.items() if k in fleet_keys and k not in ("defect", "systems")}
+    settings = {k: v for k, v in env.items() if k in _FLEET_KEYS and k not in ("defect", "systems")}
     return fleets.make_fleet(the_body, defect=defect(env.get("defect"), the_body.name), **settings)
 
 

@@ -232,9 +232,10 @@ class _Loop:
             self.env, self.policy = PopulationFleet([m.env for m in members], nthread=nthread), StackedPolicy(self.nets)
             self.checkpointer = checkpointer
         # fused: one kernel per step instead of a few per parameter (same update, ~3x cheaper on CPU)
-        self.model_optim = torch.optim.Adam(self.nets.parameters("model_loss"), lr=schedule.lr_model, fused=True)
-        self.policy_optim = torch.optim.Adam(self.nets.parameters("policy"), lr=schedule.lr_policy, fused=True)
-        self.clipped = {"model_loss": self.nets.parameters("model_loss"), "sen_loss": self.nets.parameters("policy")}
+        # each update's parameters: what its optimizer steps and its gradient clip bounds (SEN moves the policy only)
+        self.params = {"model_loss": self.nets.parameters("model_loss"), "sen_loss": self.nets.parameters("policy")}
+        self.model_optim = torch.optim.Adam(self.params["model_loss"], lr=schedule.lr_model, fused=True)
+        self.policy_optim = torch.optim.Adam(self.params["sen_loss"], lr=schedule.lr_policy, fused=True)
         self.stored = list(members[0].model_loss.in_keys)  # what the buffer keeps of a trajectory: what the model reads
         # A ring buffer that wraps overwrites slots a checkpoint still needs: it is saved with its data.
         self.wraps = self.replay and (members[0].buffer.storage.max_size
@@ -314,7 +315,7 @@ class _Loop:
             optimizer.zero_grad(set_to_none=True)
             loss_td = self.nets.call(name, data)
             _loss_sum(loss_td).backward()
-            self.nets.clip_grad_norm_(self.clipped[name], self.schedule.grad_clip)  # SEN moves the policy only
+            self.nets.clip_grad_norm_(self.params[name], self.schedule.grad_clip)
             optimizer.step()
         return loss_td.detach()
 

@@ -153,8 +153,7 @@ def points_of(cfg, done: dict[str, dict], tasks: list[Task]) -> list[dict]:
     if cfg.figure == "rq4":
         return [p for r in done.get("noise", {}).get("runs", []) for p in _rows("", r["obs_noise"], r, "noise")]
     if cfg.figure in ("rq5_T", "rq5_D"):
-        x = {"rq5_T": lambda name: int(name[1:]), "rq5_D": lambda name: int(name[1:])}[cfg.figure]
-        return [p for name, r in done.items() for p in _rows("", x(name), r, name)]
+        return [p for name, r in done.items() for p in _rows("", int(name[1:]), r, name)]  # "T7" -> 7, "D160"
     runs = iter(done.get("strengths", {}).get("runs", []))  # in the order of test.defects
     return [p for panel, pairs in strength_defects(cfg.body, cfg).items() for strength, _ in pairs
             for p in _rows(panel, strength, next(runs), "strengths")] if "strengths" in done else []

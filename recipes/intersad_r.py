@@ -115,7 +115,7 @@ def main(cfg: DictConfig) -> None:
     # Methods: detectors score the reward sequence each probe returns.
     if cfg.baselines.random:
         methods += random_probing("RR", T, action_dim, "reward",
-                                  {registry.label(d): build("detector", d) for d in cfg.baselines.detectors})
+                                  registry.detectors(cfg.baselines.detectors, name=registry.label))
     if cfg.baselines.rra:
         rounds = cfg.baselines.rra_rounds
         methods.append(Method("RRA", None, scorer=lambda fleet, seed: RRA(max_rounds=rounds).fit(

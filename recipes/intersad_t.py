@@ -105,6 +105,7 @@ def main(cfg: DictConfig) -> None:
     # ones (never a test defect), probed under the test protocol's physics and noise.
     detector, feature = build("detector", cfg.test.detector), cfg.test.feature
     proxy_detectors = registry.detectors(cfg.proxy.detectors)
+    random_detectors = registry.detectors(cfg.baselines.detectors, name=registry.label)
     protocol = {k: cfg.env[k] for k in ("obs_noise", "control_timestep", "reset", "mass", "horizon", "backend")}
     p = cfg.proxy
     ranges = PerturbationRanges(**{k: (None if p[k] is None else tuple(p[k])) for k in KINDS})
@@ -136,8 +137,7 @@ def main(cfg: DictConfig) -> None:
             methods.append(Method(f"DDPG-{registry.label(cfg.baselines.ddpg_detector)}", ddpg_actor,
                                   build("detector", cfg.baselines.ddpg_detector), "state", seed=seed))
     if cfg.baselines.random:
-        methods += random_probing("RS", cfg.env.horizon, action_dim, "state",
-                                  {registry.label(d): build("detector", d) for d in cfg.baselines.detectors})
+        methods += random_probing("RS", cfg.env.horizon, action_dim, "state", random_detectors)
 
     # The paper's loop and its ablations: SEN moves a policy, reconstruction trains the encoder-decoder.
     # With train.population a variant's seeds train together, one batch (intersad/population.py).
