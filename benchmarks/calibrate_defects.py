@@ -11,9 +11,10 @@ For each defect and each sequence k: a test fleet of ``--systems`` systems, ``--
 defective, at the body's observation noise (the recipes' body presets), seeded ``--seed + k``, with the
 default control step and reset; every system is probed with ``SharedRandomSequence(T, action_dim,
 seed=k)`` (the RS-iForest row of ``recipes/intersad_t.py``) and iForest (``--detector``: iforest, lof
-or ocsvm) scores the flattened state sequence. ``--defects`` also takes the bodies' shipped thick
-defects (``thick_cheetah``, ..., ``thick_ant``). Prints one line per defect (median, best and worst
-ROC-AUC over the sequences); the last line is a JSON object with every sequence's ROC-AUC.
+or ocsvm) scores the recipe's feature (``--feature``, default ``response``: the states s_1..s_T).
+``--defects`` also takes the bodies' shipped thick defects (``thick_cheetah``, ..., ``thick_ant``).
+Prints one line per defect (median, best and worst ROC-AUC over the sequences); the last line is a
+JSON object with every sequence's ROC-AUC.
 
 This is how the unseen-defect set of ``components/defects.py`` was calibrated: each defect's median
 sits in .6-.8, visible to a lucky random probe but far from trivial.
@@ -46,7 +47,8 @@ OBS_NOISE = {"cheetah": 0.02, "walker": 0.05, "hopper": 0.05, "quadruped": 0.04,
 
 
 def aucs(body: str, defect: Defect, sequences: int, systems: int, anomaly_ratio: float, horizon: int,
-         seed: int, obs_noise: float | None = None, detector: str = "iforest") -> list[float]:
+         seed: int, obs_noise: float | None = None, detector: str = "iforest",
+         feature: str = "response") -> list[float]:
     """ROC-AUC of RS-<detector> for sequences 0..sequences-1, each on its own test fleet."""
     noise = OBS_NOISE[body] if obs_noise is None else obs_noise
     out = []
@@ -57,7 +59,7 @@ def aucs(body: str, defect: Defect, sequences: int, systems: int, anomaly_ratio:
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # an unstable system is scored from its frozen state
             td = probe(fleet, policy)
-        _, scores = score(td, Method(f"RS-{detector}", policy, registry.build("detector", detector), "state"), seed + k)
+        _, scores = score(td, Method(f"RS-{detector}", policy, registry.build("detector", detector), feature), seed + k)
         out.append(float(roc_auc_score(td[keys.LABEL][:, 0].numpy(), scores)))
     return out
 
@@ -75,7 +77,9 @@ def main(argv=None) -> dict:
     parser.add_argument("--horizon", type=int, default=10)
     parser.add_argument("--obs-noise", type=float, default=None, help="default: the body's preset noise")
     parser.add_argument("--detector", default="iforest", choices=["iforest", "lof", "ocsvm"],
-                        help="scores the flattened state sequence (default: iforest, the calibration's)")
+                        help="default: iforest, the calibration's")
+    parser.add_argument("--feature", default="response", choices=["response", "state", "trajectory"],
+                        help="what the detector scores (test.feature; default: the recipe's, response)")
     parser.add_argument("--seed", type=int, default=1000, help="fleet k is seeded seed + k (the recipes' test seed)")
     args = parser.parse_args(argv)
     torch.set_num_threads(1)  # as the recipes
@@ -98,14 +102,15 @@ def main(argv=None) -> dict:
     for name, (body, defect) in todo.items():
         start = time.perf_counter()
         a = aucs(body, defect, args.sequences, args.systems, args.anomaly_ratio, args.horizon, args.seed,
-                 args.obs_noise, args.detector)
+                 args.obs_noise, args.detector, args.feature)
         results[name] = dict(body=body, defect=repr(defect), median=round(float(np.median(a)), 4),
                              best=round(max(a), 4), worst=round(min(a), 4), roc_auc=[round(x, 4) for x in a],
                              seconds=round(time.perf_counter() - start, 1))
         r = results[name]
         print(f"{name:40s} {body:8s} {r['median']:.3f}  {r['best']:.3f}  {r['worst']:.3f}  ({r['seconds']} s)",
               flush=True)
-    out = dict(detector=args.detector, sequences=args.sequences, systems=args.systems, anomaly_ratio=args.anomaly_ratio,
+    out = dict(detector=args.detector, feature=args.feature, sequences=args.sequences, systems=args.systems,
+               anomaly_ratio=args.anomaly_ratio,
                horizon=args.horizon, seed=args.seed, defects=results)
     print(json.dumps(out))
     return out

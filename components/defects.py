@@ -40,9 +40,9 @@ THICK = (THICK_CHEETAH, THICK_WALKER, THICK_HOPPER, THICK_QUADRUPED, THICK_ANT) 
 # ---------------------------------------------------------------------------- unseen-defect set
 # Defects that are not radius changes (actuator wear, damped or stiff joints, heavier parts), for
 # measuring generalisation only: the method is tuned on the thick defects above and on normal fleets,
-# then measured on these. Each is calibrated so that one shared uniform random sequence (RS-iForest,
-# 1000 systems, 10% defective, the body's preset noise) has a median ROC-AUC of .6-.8 over 20
-# sequences: `python benchmarks/calibrate_defects.py` (README "Unseen-defect set").
+# then measured on these. Each is calibrated so that one shared uniform random sequence (RS-iForest
+# on the response s_1..s_T, 1000 systems, 10% defective, the body's preset noise) has a median ROC-AUC
+# of .6-.8 over 20 sequences: `python benchmarks/calibrate_defects.py` (README "Unseen-defect set").
 UNSEEN = [  # (body, defect)
     ("cheetah", Defect(actuator_gear(["bthigh", "bshin", "bfoot"], scale=0.87), name="weak_back_actuators_cheetah")),
     ("cheetah", Defect(joint_damping(["fthigh", "fshin", "ffoot"], scale=1.7), name="damped_front_joints_cheetah")),
@@ -52,7 +52,7 @@ UNSEEN = [  # (body, defect)
     ("walker", Defect(joint_damping(["right_knee", "left_knee"], add=0.5), name="damped_knees_walker")),
     ("walker", Defect(geom_density(["torso"], scale=1.3), name="heavy_torso_walker")),
     ("hopper", Defect(actuator_gear(["hip", "knee"], scale=0.85), name="weak_hip_knee_hopper")),
-    ("hopper", Defect(joint_stiffness(["knee", "ankle"], add=25.0), name="stiff_knee_ankle_hopper")),
+    ("hopper", Defect(joint_stiffness(["knee", "ankle"], add=20.0), name="stiff_knee_ankle_hopper")),
     ("hopper", Defect(geom_density(["torso"], scale=1.8), name="heavy_torso_hopper")),
     ("ant", Defect(actuator_gear(["front_left_hip", "front_left_ankle"], scale=0.8), name="weak_front_left_leg_ant")),
     ("ant", Defect(joint_damping(["back_right_hip", "back_right_ankle", "back_left_hip", "back_left_ankle"], scale=1.7),

@@ -1,9 +1,12 @@
 """Per-system feature vectors that detectors score, from a fleet's probing trajectories ``[N, T]``.
 
-Kinds: ``"state"`` the observed states s_0..s_{T-1} flattened; ``"trajectory"`` the (s_t, a_t)
-pairs flattened (the paper's tau, as the authors' code scored it); ``"embedding"`` the encoder's
-output flattened (RQ4); ``"reward"`` the T rewards (InterSAD-R). ``final_state=True`` appends
-the last observed state s_T (the response to the last action) to "state" and "trajectory".
+Kinds: ``"response"`` the states the probe's T actions led to, s_1..s_T, flattened;
+``"state"`` the observed states s_0..s_{T-1} flattened (the paper's); ``"trajectory"`` the
+(s_t, a_t) pairs flattened (the paper's tau, as the authors' code scored it); ``"embedding"`` the
+encoder's output flattened (RQ4); ``"reward"`` the T rewards (InterSAD-R). "response" is "state"
+one step later: it drops s_0, on which no action has acted yet (it carries the reset spread and
+the noise), and adds s_T, the response to the last action, which "state" never sees.
+``final_state=True`` appends s_T to "state" and "trajectory".
 Features never include the ``keys.SYSTEM`` sub-tree: labels are for the metrics only.
 """
 
@@ -15,7 +18,7 @@ from tensordict import TensorDictBase
 
 from intersad import keys
 
-FEATURE_KINDS = ("state", "trajectory", "embedding", "reward")
+FEATURE_KINDS = ("response", "state", "trajectory", "embedding", "reward")
 
 
 def features(
@@ -46,6 +49,8 @@ def features(
         parts = [out.get(embedding_key)]
     elif kind == "reward":
         parts = [td.get((keys.NEXT, keys.REWARD))]
+    elif kind == "response":
+        parts = [td.get((keys.NEXT, keys.OBS))]
     else:
         parts = [td.get(keys.OBS)] + ([td.get(keys.ACTION)] if kind == "trajectory" else [])
         parts = [torch.cat(parts, dim=-1).reshape(N, -1)]

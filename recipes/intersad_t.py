@@ -43,9 +43,9 @@ from intersad.run import ABLATIONS, Run, variants
 from intersad.sensitivity import KINDS, PerturbationRanges, SensitivityProxy
 
 # What each config key may be; checked before anything is built (intersad/config.py).
+FEATURES = ("response", "state", "trajectory")  # no embedding: InterSAD-T's probe is open loop, without an encoder
 RULES = {
-    **recipe_rules(features=("state", "trajectory")), **registry.part_rules(), "env.body": registry.body_rule,
-    "test.feature": choice("state", "trajectory", why="InterSAD-T's probe is an open-loop sequence, no encoder"),
+    **recipe_rules(features=FEATURES), **registry.part_rules(), "env.body": registry.body_rule,
     "env.mass": choice(*MASS_MODES), "env.reset": choice(*RESETS), "env.backend": choice(*BACKENDS),
     "env.horizon": integer(min=1), "env.tolerance": number(min=0, max=1, open_max=True),
     "test.obs_noise": optional(numbers(min_len=1, min=0)), "test.embedding": boolean,
@@ -135,9 +135,9 @@ def main(cfg: DictConfig) -> None:
                                     checkpoint_every=cfg.baselines.ddpg_checkpoint_every, logger=run.logger,
                                     name=f"DDPG/seed{seed}")
             methods.append(Method(f"DDPG-{registry.label(cfg.baselines.ddpg_detector)}", ddpg_actor,
-                                  build("detector", cfg.baselines.ddpg_detector), "state", seed=seed))
+                                  build("detector", cfg.baselines.ddpg_detector), feature, seed=seed))
     if cfg.baselines.random:
-        methods += random_probing("RS", cfg.env.horizon, action_dim, "state", random_detectors)
+        methods += random_probing("RS", cfg.env.horizon, action_dim, feature, random_detectors)
 
     # The paper's loop and its ablations: SEN moves a policy, reconstruction trains the encoder-decoder.
     # With train.population a variant's seeds train together, one batch (intersad/population.py).

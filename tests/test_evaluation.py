@@ -19,6 +19,7 @@ from intersad.evaluation import (
     tables,
     unstable_systems,
 )
+from intersad.features import features
 from intersad.probes import OpenLoopSequence, SharedRandomSequence
 from intersad.spec_edits import Defect, actuator_gear
 
@@ -65,6 +66,26 @@ def test_every_method_meets_the_same_initial_states_and_noise():
     np.testing.assert_array_equal(met[0].numpy(), a["features"][:, :OBS_DIM])
     # a new repeat is a new fleet: other initial states and noise
     assert not torch.equal(met[0], met[1])
+
+
+def test_the_response_is_the_state_sequence_one_step_later():
+    """"response" (s_1..s_T) drops s_0, which no action has touched, and adds s_T, the last action's response."""
+    fleet = _test_fleet()(0)
+
+    def both(actions):
+        fleet.set_seed(3)
+        td = probe(fleet, OpenLoopSequence(actions))
+        return features(td, "state"), features(td, "response")
+
+    first = torch.zeros(HORIZON, ACTION_DIM)
+    last_differs = first.clone()
+    last_differs[-1] = 1.0
+    state, response = both(first)
+    assert response.shape == state.shape
+    np.testing.assert_array_equal(response[:, :-OBS_DIM], state[:, OBS_DIM:])
+    state_b, response_b = both(last_differs)
+    np.testing.assert_array_equal(state, state_b)  # the state sequence never sees the last action's effect
+    assert not np.allclose(response[:, -OBS_DIM:], response_b[:, -OBS_DIM:])
 
 
 def test_a_blatant_defect_is_scored_higher_through_evaluate():

@@ -40,7 +40,7 @@ train:
 
 search:              # InterSAD-T's probe: an evolution strategy over open-loop probes (intersad/probe_search.py)
   initial: 24          # uniform random sequences scored first (their best is RS-selected)
-  generations: 10
+  generations: 20
   population: 12       # children per generation
   elites: 4            # best sequences so far that are mutated
   mutation_std: 0.2
@@ -83,7 +83,8 @@ test:
   obs_noise: null      # null: env.obs_noise; or a list of noise levels, one table each (with defects: each pair)
   detector: iforest    # the paper loop's: a short name, {name: iforest, n_estimators: 300} or {_target_: ...}
                        # (InterSAD-T's is chosen on the proxy among proxy.detectors; DDPG's: baselines.ddpg_detector)
-  feature: state       # state | trajectory (InterSAD-T's open-loop probe has no encoder to embed with)
+  feature: response    # every method's: response (s_1..s_T, what the T actions led to) | state (s_0..s_{T-1},
+                       # the paper's) | trajectory ((s_t, a_t) pairs); no embedding: InterSAD-T's probe has no encoder
   embedding: false     # true: the paper loop's rows also scored on their encoder's embedding ("supplementary")
 
 baselines:
