@@ -43,14 +43,14 @@ class SearchSchedule:
 
     Attributes:
         initial: uniform random sequences scored first (their best is ``RS-selected``).
-        generations: cross-entropy generations after them.
+        generations: generations of the evolution strategy after them.
         population: sequences sampled per generation.
         elites: best sequences so far that are mutated.
         mutation_std: std of a mutation's Gaussian step per action coordinate (the box is [-1, 1]).
     """
 
     initial: int = 24
-    generations: int = 10
+    generations: int = 20
     population: int = 12
     elites: int = 4
     mutation_std: float = 0.2
