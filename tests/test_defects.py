@@ -307,12 +307,14 @@ def test_calibration_script_prints_its_json_last():
 
     root = Path(__file__).resolve().parents[1]
     candidate = json.dumps([{"kind": "actuator", "field": "gear", "names": ["bthigh"], "scale": 0.5}])
-    for args in (["--defects", "heavy_torso_cheetah"], ["--body", "cheetah", "--defect", candidate]):
+    for args, feature in ((["--defects", "heavy_torso_cheetah"], "response"),
+                          (["--body", "cheetah", "--defect", candidate, "--feature", "state"], "state")):
         out = subprocess.run([sys.executable, "benchmarks/calibrate_defects.py", *args, "--sequences", "2",
                               "--systems", "40"], cwd=root, capture_output=True, text=True, check=True)
         result = json.loads(out.stdout.strip().splitlines()[-1])
         (row,) = result["defects"].values()
         assert result["sequences"] == 2 and len(row["roc_auc"]) == 2 and row["body"] == "cheetah"
+        assert result["feature"] == feature  # the recipe's default, or the one asked for
         assert row["worst"] <= row["median"] <= row["best"] <= 1
 
 
