@@ -14,7 +14,9 @@ the ``elites`` best so far (``population`` children, the parents in turn, Gaussi
 ``mutation_std`` clipped to the box). Children of the best sequences, rather than samples of a
 Gaussian fitted to them: the average of good probes is a weaker probe (it excites the body less).
 The best sequence found is the probe; the best of the initial random ones is the ``RS-selected``
-baseline (random probing with the same label-free choice, no search). Every generation is
+baseline (random probing with the same label-free choice, no search). With validators (fresh
+proxies), "best" is judged again at the end: the finalists are re-scored on them, so that the
+probe is one whose score holds on other random defects, not the luckiest of hundreds of draws. Every generation is
 checkpointed: an interrupted search resumes exactly.
 
 It must not read a test fleet: the objective's only labels are the perturbations it drew itself.
@@ -26,7 +28,7 @@ import math
 import os
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Callable
+from typing import Callable, Sequence
 
 import torch
 from tqdm import tqdm
@@ -47,6 +49,8 @@ class SearchSchedule:
         population: sequences sampled per generation.
         elites: best sequences so far that are mutated.
         mutation_std: std of a mutation's Gaussian step per action coordinate (the box is [-1, 1]).
+        finalists: with validators, the best sequences (of all, and of the initial draw for
+            RS-selected) re-scored on them at the end; 0: keep the best score as it is.
     """
 
     initial: int = 24
@@ -54,12 +58,13 @@ class SearchSchedule:
     population: int = 12
     elites: int = 4
     mutation_std: float = 0.2
+    finalists: int = 8
 
     def __post_init__(self):
-        for name in ("initial", "generations", "population", "elites"):
-            value = getattr(self, name)
-            if not isinstance(value, int) or isinstance(value, bool) or value < (0 if name == "generations" else 1):
-                raise ValueError(f"search.{name} must be an int >= {0 if name == 'generations' else 1}, got {value!r}")
+        for name in ("initial", "generations", "population", "elites", "finalists"):
+            value, least = getattr(self, name), (0 if name in ("generations", "finalists") else 1)
+            if not isinstance(value, int) or isinstance(value, bool) or value < least:
+                raise ValueError(f"search.{name} must be an int >= {least}, got {value!r}")
         if self.elites > self.initial:
             raise ValueError(f"search.elites={self.elites} must be <= search.initial={self.initial}")
         std = self.mutation_std
@@ -70,7 +75,7 @@ class SearchSchedule:
 @dataclass
 class SearchResult:
     probe: OpenLoopSequence  # the best sequence found
-    score: float
+    score: float  # its objective score (with validators: the mean of that and its validators' scores)
     rs_selected: OpenLoopSequence  # the best of the initial random sequences
     rs_selected_score: float
     history: list[float]  # the best score after the initial draw and after each generation
@@ -83,6 +88,7 @@ def search_probe(
     action_dim: int,
     *,
     schedule: SearchSchedule = SearchSchedule(),
+    validators: Sequence[Callable[[OpenLoopSequence], float]] = (),
     seed: int = 0,
     checkpoint: str | os.PathLike | None = None,
     logger=None,
@@ -90,6 +96,13 @@ def search_probe(
     progress: bool = True,
 ) -> SearchResult:
     """Search an open-loop probe maximising ``objective`` (e.g. a ``SensitivityProxy``).
+
+    ``validators``: objectives of the same kind drawn independently (fresh ``SensitivityProxy``
+    seeds: other random defects, placements, initial states and noise). The best of hundreds of
+    noisy scores is mostly a lucky one, so the ``schedule.finalists`` best sequences are re-scored
+    on them and the probe is the finalist of the best mean score (objective's and validators');
+    RS-selected likewise among the initial draw's finalists. Nothing of this is checkpointed: it is
+    recomputed from the search's candidates, deterministically.
 
     ``checkpoint``: a file the search state is written to after every generation and resumed from
     (candidates, scores, random state); a finished search returns from it without scoring again.
@@ -163,10 +176,33 @@ def search_probe(
     history = [float(initial.max())] + [float(scores[: schedule.initial + g * schedule.population].max())
                                         for g in range(1, generation + 1)]
     best, rs_best = int(scores.argmax()), int(initial.argmax())
+    if validators and schedule.finalists:
+        best, rs_best, scores = _validate(candidates, scores, schedule, validators, progress, name)
     probe = OpenLoopSequence(candidates[best])
     detector = objective.best_detector(probe)[0] if hasattr(objective, "best_detector") else None
     return SearchResult(probe, float(scores[best]), OpenLoopSequence(candidates[rs_best]), float(scores[rs_best]),
                         history, detector)
+
+
+def _validate(candidates, scores, schedule: SearchSchedule, validators, progress: bool, name: str):
+    """The finalists' mean scores over the objective and every validator: ``(best, rs_best, scores)``,
+    ``scores`` holding those means for the finalists (the other candidates keep their own)."""
+    k = schedule.finalists
+    order = scores.argsort(descending=True, stable=True)
+    rs_order = scores[: schedule.initial].argsort(descending=True, stable=True)
+    finalists = sorted({int(i) for i in order[:k]} | {int(i) for i in rs_order[:k]})
+    means = scores.clone()
+    with tqdm(total=len(finalists) * len(validators), desc=f"{name} finalists", disable=not progress,
+              dynamic_ncols=True) as bar:
+        for i in finalists:
+            values = [float(scores[i])]
+            for validator in validators:
+                values.append(float(validator(OpenLoopSequence(candidates[i]))))
+                bar.update(1)
+            means[i] = sum(values) / len(values)
+    best = max((int(i) for i in order[:k]), key=lambda i: (float(means[i]), -i))
+    rs_best = max((int(i) for i in rs_order[:k]), key=lambda i: (float(means[i]), -i))
+    return best, rs_best, means
 
 
 def _log(logger, name: str, scores: torch.Tensor, generation: int) -> None:

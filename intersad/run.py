@@ -60,7 +60,9 @@ RESUME_FREE = ("seed", "train.seeds", "train.population", "run_dir", "progress",
                "test.num_systems", "test.anomaly_ratio", "test.repeats", "test.seed", "test.defects", "test.detector",
                "baselines.random", "baselines.paper_loop", "baselines.ddpg", "baselines.ablations", "baselines.rra",
                "baselines.rra_rounds", "test.obs_noise", "test.embedding", "baselines.detectors",
-               "baselines.ddpg_detector")
+               "baselines.ddpg_detector",
+               # the search's final pick is recomputed from its checkpointed candidates on every run
+               "search.finalists", "proxy.validation")
 
 
 def _flatten(d: dict, prefix: str = ""):
@@ -197,14 +199,16 @@ class Run:
             train_population(list(members.values()), schedule=self._schedule(), checkpointer=checkpointer,
                              logger=self.logger, progress=self.progress)
 
-    def search(self, name: str, *, objective, horizon: int, action_dim: int, seed: int | None = None) -> SearchResult:
+    def search(self, name: str, *, objective, horizon: int, action_dim: int, seed: int | None = None,
+               validators=()) -> SearchResult:
         """Search a probe for ``objective`` (``probe_search.search_probe`` with ``cfg.search``),
         resuming from this run directory; the probe found is also written as the method's
         checkpoint, so ``recipes/score.py`` scores it like a trained policy."""
         checkpointer = self.checkpointer(name, seed)
         result = search_probe(
             objective, horizon, action_dim, schedule=SearchSchedule(**OmegaConf.to_container(self.cfg.search)),
-            seed=self.cfg.seed if seed is None else seed, checkpoint=checkpointer.directory / "search.pt",
+            validators=validators, seed=self.cfg.seed if seed is None else seed,
+            checkpoint=checkpointer.directory / "search.pt",
             logger=self.logger, name=metric_path(name, None if seed is None else f"seed{seed}"), progress=self.progress,
         )
         checkpointer.save(iteration=len(result.history) - 1, modules={"policy": result.probe}, optimizers={}, done=True,

@@ -53,6 +53,7 @@ RULES = {
     "train.anomaly_ratio": number(min=0, max=1, open_max=True),
     "search.initial": integer(min=1), "search.generations": integer(min=0), "search.population": integer(min=1),
     "search.elites": integer(min=1), "search.mutation_std": number(min=0, open_min=True),
+    "search.finalists": integer(min=0), "proxy.validation": integer(min=0),
     "proxy.num_normal": integer(min=2), "proxy.per_group": integer(min=1), "proxy.draws": integer(min=1),
     **{f"proxy.{kind}": optional(interval) for kind in KINDS},
     "proxy.detectors": rule("detector", many=True), "proxy.seed_offset": integer(min=0),
@@ -110,10 +111,10 @@ def main(cfg: DictConfig) -> None:
     p = cfg.proxy
     ranges = PerturbationRanges(**{k: (None if p[k] is None else tuple(p[k])) for k in KINDS})
 
-    def proxy(seed):
+    def proxy(seed, fresh=0):  # fresh > 0: a validator, drawn apart from every seed's search proxy
         return SensitivityProxy(registry.body(cfg.env.body), ranges=ranges, num_normal=p.num_normal,
                                 per_group=p.per_group, draws=p.draws, detectors=proxy_detectors, feature=feature,
-                                seed=p.seed_offset + seed, **protocol)
+                                seed=p.seed_offset + seed + 1_000_000 * fresh, **protocol)
 
     # Every trained method once per training seed; each seed's results are its own, the table pools them.
     methods = []
@@ -122,7 +123,7 @@ def main(cfg: DictConfig) -> None:
         # bodies (label-free); RS-selected: the best of the search's initial random sequences.
         sensitivity = proxy(seed)
         found = run.search("InterSAD-T", seed=seed, objective=sensitivity, horizon=cfg.env.horizon,
-                           action_dim=action_dim)
+                           action_dim=action_dim, validators=[proxy(seed, v + 1) for v in range(p.validation)])
         methods.append(Method("InterSAD-T", found.probe, proxy_detectors[found.detector], feature, seed=seed))
         if cfg.baselines.random:
             best = sensitivity.best_detector(found.rs_selected)[0]

@@ -107,3 +107,35 @@ def test_open_loop_sequence_plays_its_steps():
         probe(TensorDict({keys.STEP_COUNT: torch.tensor([[10]])}, batch_size=[1]))
     with pytest.raises(ValueError, match="T, action_dim"):
         OpenLoopSequence(torch.zeros(10))
+
+
+def test_validators_pick_the_finalist_that_holds_up_not_the_lucky_best():
+    """A score that only the search's own objective gives (a lucky draw) loses to the finalists' mean."""
+    lucky = torch.rand(6, 10, 3, generator=torch.Generator().manual_seed(4))[0] * 2 - 1  # the first initial draw
+
+    def is_lucky(probe):
+        return torch.equal(probe.actions, lucky)
+
+    def objective(probe):
+        return closeness(probe) + (100.0 if is_lucky(probe) else 0.0)
+
+    calls = []
+
+    def validator(probe):
+        calls.append(probe.actions)
+        return closeness(probe) - (1000.0 if is_lucky(probe) else 0.0)
+
+    schedule = SearchSchedule(initial=6, generations=2, population=5, elites=3, finalists=3)
+    plain = search_probe(objective, 10, 3, schedule=schedule, seed=4, progress=False)
+    assert is_lucky(plain.probe) and is_lucky(plain.rs_selected)  # the objective alone keeps the fluke
+    checked = search_probe(objective, 10, 3, schedule=schedule, validators=[validator, validator], seed=4,
+                           progress=False)
+    assert not is_lucky(checked.probe) and not is_lucky(checked.rs_selected)
+    assert checked.history == plain.history  # the search itself is the same
+    assert checked.score == pytest.approx(closeness(checked.probe))  # mean of the objective's and validators'
+    # the finalists: the 3 best of all and the 3 best of the initial draw, each scored once per validator
+    assert len(calls) % 2 == 0 and 3 <= len(calls) // 2 <= 6
+    off = search_probe(objective, 10, 3, schedule=SearchSchedule(initial=6, generations=2, population=5, elites=3,
+                                                                 finalists=0),
+                       validators=[validator], seed=4, progress=False)
+    assert is_lucky(off.probe)  # finalists=0: validators unused

@@ -44,6 +44,8 @@ search:              # InterSAD-T's probe: an evolution strategy over open-loop 
   population: 12       # children per generation
   elites: 4            # best sequences so far that are mutated
   mutation_std: 0.2
+  finalists: 8         # the best sequences (and the initial draw's best, for RS-selected) re-scored on
+                       # proxy.validation fresh proxies; the probe: the best mean score (0: the best score)
 
 proxy:               # the search's label-free objective (intersad/sensitivity.py): mean ROC-AUC over kinds
   num_normal: 450      # nominal bodies, and `draws` random defects per kind (each element x U(low, high)),
@@ -55,6 +57,7 @@ proxy:               # the search's label-free objective (intersad/sensitivity.p
   damping: [0.5, 2.0]  # every damped joint
   detectors: [iforest]  # InterSAD-T's detector: the one of these that reads its probe best on the proxy
   seed_offset: 100000  # proxy seed = seed_offset + training seed (apart from training and test fleets)
+  validation: 2        # fresh proxies the finalists are re-scored on (proxy seed + 1000000 v, v = 1, 2...)
 
 policy:              # the paper loop's (and DDPG's) policy: a short name and its arguments, or _target_
   name: mlp            # components/registry.py POLICIES

@@ -22,7 +22,9 @@ search:
   generations: 1
   population: 3
   elites: 2
+  finalists: 2
 proxy:
   num_normal: 60
   per_group: 10
   draws: 1
+  validation: 1
