@@ -110,8 +110,7 @@ def main(argv=None) -> dict:
         print(f"{name:40s} {body:8s} {r['median']:.3f}  {r['best']:.3f}  {r['worst']:.3f}  ({r['seconds']} s)",
               flush=True)
     out = dict(detector=args.detector, feature=args.feature, sequences=args.sequences, systems=args.systems,
-               anomaly_ratio=args.anomaly_ratio,
-               horizon=args.horizon, seed=args.seed, defects=results)
+               anomaly_ratio=args.anomaly_ratio, horizon=args.horizon, seed=args.seed, defects=results)
     print(json.dumps(out))
     return out
 

@@ -16,8 +16,8 @@ Gaussian fitted to them: the average of good probes is a weaker probe (it excite
 The best sequence found is the probe; the best of the initial random ones is the ``RS-selected``
 baseline (random probing with the same label-free choice, no search). With validators (fresh
 proxies), "best" is judged again at the end: the finalists are re-scored on them, so that the
-probe is one whose score holds on other random defects, not the luckiest of hundreds of draws. Every generation is
-checkpointed: an interrupted search resumes exactly.
+probe is one whose score holds on other random defects, not the luckiest of hundreds of draws.
+Every generation is checkpointed: an interrupted search resumes exactly.
 
 It must not read a test fleet: the objective's only labels are the perturbations it drew itself.
 """

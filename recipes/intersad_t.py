@@ -120,7 +120,8 @@ def main(cfg: DictConfig) -> None:
     methods = []
     for seed in run.training_seeds():
         # InterSAD-T: the open-loop probe, and the detector reading it, that best reveal perturbed
-        # bodies (label-free); RS-selected: the best of the search's initial random sequences.
+        # bodies (label-free); RS-selected: the best of the search's initial random sequences (both
+        # picked among finalists re-scored on fresh proxies, proxy.validation).
         sensitivity = proxy(seed)
         found = run.search("InterSAD-T", seed=seed, objective=sensitivity, horizon=cfg.env.horizon,
                            action_dim=action_dim, validators=[proxy(seed, v + 1) for v in range(p.validation)])
