@@ -123,8 +123,9 @@ def main(cfg: DictConfig) -> None:
         # bodies (label-free); RS-selected: the best of the search's initial random sequences (both
         # picked among finalists re-scored on fresh proxies, proxy.validation).
         sensitivity = proxy(seed)
+        validators = [proxy(seed, v + 1) for v in range(p.validation if cfg.search.finalists else 0)]
         found = run.search("InterSAD-T", seed=seed, objective=sensitivity, horizon=cfg.env.horizon,
-                           action_dim=action_dim, validators=[proxy(seed, v + 1) for v in range(p.validation)])
+                           action_dim=action_dim, validators=validators)
         methods.append(Method("InterSAD-T", found.probe, proxy_detectors[found.detector], feature, seed=seed))
         if cfg.baselines.random:
             best = sensitivity.best_detector(found.rs_selected)[0]
