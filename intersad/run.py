@@ -59,7 +59,7 @@ RESUME_FREE = ("seed", "train.seeds", "train.population", "run_dir", "progress",
                "replay.scratch_dir", "train.checkpoint_every", "train.log_every", "baselines.ddpg_checkpoint_every",
                "test.num_systems", "test.anomaly_ratio", "test.repeats", "test.seed", "test.defects", "test.detector",
                "baselines.random", "baselines.paper_loop", "baselines.ddpg", "baselines.ablations", "baselines.rra",
-               "baselines.rra_rounds", "test.obs_noise", "test.embedding", "baselines.detectors",
+               "baselines.rra_rounds", "baselines.search", "test.obs_noise", "test.embedding", "baselines.detectors",
                "baselines.ddpg_detector",
                # the search's final pick is recomputed from its checkpointed candidates on every run
                "search.finalists", "proxy.validation")

@@ -38,6 +38,7 @@ from intersad.features import FEATURE_KINDS
 from intersad.losses import SEN_FORMS, RewardPredictionLoss, SENLoss
 from intersad.replay import make_trajectory_buffer
 from intersad.run import Run, variants
+from intersad.sensitivity import SignalToNoise
 
 # What each config key may be; checked before anything is built (intersad/config.py).
 RULES = {
@@ -47,7 +48,10 @@ RULES = {
     "model.reward_hidden": integer(min=1), "sen.form": choice(*SEN_FORMS), "sen.target": choice("reward", "embedding"),
     "sen.relative_eps": number(min=0, open_min=True),
     "baselines.random": boolean, "baselines.rra": boolean, "baselines.rra_rounds": integer(min=1),
-    "baselines.ablations": subset("sen"),
+    "baselines.ablations": subset("sen"), "baselines.search": boolean,
+    "search.initial": integer(min=1), "search.generations": integer(min=0), "search.population": integer(min=1),
+    "search.elites": integer(min=1), "search.mutation_std": number(min=0, open_min=True),
+    "search.finalists": integer(min=0),
 }
 
 
@@ -111,6 +115,17 @@ def main(cfg: DictConfig) -> None:
                                           batch_size=cfg.train.batch_size),
         )
         methods.append(Method(variant.name, pi, build("detector", cfg.test.detector), cfg.test.feature, seed=seed))
+
+    # InterSAD-R (search): the open-loop probe whose reward stands out most against the spread of
+    # the normal training fleet (SignalToNoise, label-free), found by InterSAD-T's probe search.
+    # For robot fleets; an open-loop probe cannot read a user's profile (see the README).
+    if cfg.baselines.search:
+        for seed in run.training_seeds():
+            normal = systems(cfg.train.num_systems, 0.0, cfg.anomaly.strengths[0], seed)  # probed all at once
+            found = run.search("InterSAD-R (search)", seed=seed, horizon=T, action_dim=action_dim,
+                               objective=SignalToNoise(normal, feature=cfg.test.feature, seed=seed))
+            methods.append(Method("InterSAD-R (search)", found.probe, build("detector", cfg.test.detector),
+                                  cfg.test.feature, seed=seed))
 
     # Methods: detectors score the reward sequence each probe returns.
     if cfg.baselines.random:

@@ -94,6 +94,19 @@ def test_intersad_r_smoke(tmp_path):
 
 
 @pytest.mark.slow
+def test_intersad_r_on_robots_adds_the_searched_probe(tmp_path):
+    run_recipe("intersad_r.py", "env=cheetah_reward", "preset=smoke", f"run_dir={tmp_path}", "baselines.ablations=[]",
+               "baselines.rra=false", "train.seeds=2")
+    results = json.loads((tmp_path / "results.json").read_text())
+    assert [r["reward_scale"] for r in results["runs"]] == [1.1, 1.2, 1.5]
+    for r in results["runs"]:
+        check_summary(r["methods"], {"InterSAD-R", "InterSAD-R (search)", "RR-iForest", "RR-LOF", "RR-OCSVM"})
+        assert [p["seed"] for p in r["methods"]["InterSAD-R (search)"]["per_seed"]] == [0, 1]
+    for seed in (0, 1):  # each seed's search checkpointed, so a rerun resumes it
+        assert (tmp_path / "checkpoints" / "intersad_r_search" / f"seed{seed}" / "search.pt").exists()
+
+
+@pytest.mark.slow
 def test_encoder_swap_is_one_override(tmp_path):
     run_recipe("intersad_t.py", "preset=smoke", f"run_dir={tmp_path}", "model.encoder=gru", "baselines.ddpg=false",
                "baselines.random=false", "baselines.ablations=[]", "test.repeats=1")

@@ -57,7 +57,16 @@ test:
   detector: ocsvm    # InterSAD-R's, on the reward sequence as the authors: a short name, {name: ..., args} or {_target_: ...}
   feature: reward
 
+search:              # InterSAD-R (search)'s probe: InterSAD-T's evolution strategy (intersad/probe_search.py)
+  initial: 24          # uniform random sequences scored first
+  generations: 20
+  population: 12       # children per generation
+  elites: 4            # best sequences so far that are mutated
+  mutation_std: 0.2
+  finalists: 0         # no validators here: the objective is scored on the whole normal training fleet
+
 baselines:
+  search: ${env.search}  # InterSAD-R (search): set by the env (robot fleets: true; users: false)
   random: true       # RR-<detector> for each of baselines.detectors
   detectors: [iforest, lof, ocsvm]
   rra: true

@@ -8,6 +8,7 @@ env:
   reward_anomaly: scale   # scale (RewardScale) | bias (RewardBias) (components/registry.py), or {_target_: ...}
   obs_noise: 0.02
   horizon: 10
+  search: true            # InterSAD-R (search), an open-loop probe: robots of one body answer it alike
   explore_std: 0.1
   anomaly_name: reward_scale
   anomaly_strengths: [1.1, 1.2, 1.5]

@@ -5,6 +5,7 @@ simulator: virtualtaobao   # components/registry.py USERS, or {_target_: my.User
 weights_dir: ???
 obs_noise: 0.0
 horizon: 10
+search: false          # InterSAD-R (search) off: an open-loop probe cannot read a user's profile
 explore_std: 0.1       # training-probe exploration (InterSAD-R learns what makes users respond)
 anomaly_name: fake_click_ratio
 anomaly_strengths: [0.005, 0.01, 0.015]

@@ -10,6 +10,11 @@ test:
   num_systems: 300
   anomaly_ratio: 0.03
   repeats: 2
+search:
+  initial: 4
+  generations: 1
+  population: 3
+  elites: 2
 baselines:
   rra_rounds: 3
 logger:
