@@ -87,6 +87,12 @@ def main(cfg: DictConfig) -> None:
     obs_dim, action_dim = probe_spec.observation_spec[keys.OBS].shape[-1], probe_spec.action_spec.shape[-1]
     T = env_cfg.horizon
 
+    # How revealing a probe is of a miscalibrated reward, label-free: the reward's signal-to-noise
+    # over the whole normal training fleet (intersad/sensitivity.py).
+    def signal_to_noise(seed):
+        normal = systems(cfg.train.num_systems, 0.0, cfg.anomaly.strengths[0], seed)  # probed all at once
+        return SignalToNoise(normal, feature=cfg.test.feature, seed=seed)
+
     # InterSAD-R and its ablation: the encoder reads (s, a), the decoder predicts the reward sequence.
     methods = []
     runs = [(s, v) for s in run.training_seeds() for v in variants("InterSAD-R", cfg.baselines.ablations)]
@@ -113,17 +119,17 @@ def main(cfg: DictConfig) -> None:
             sen_loss=sen,
             buffer=make_trajectory_buffer(cfg.replay.capacity, scratch_dir=run.replay_storage(variant, seed),
                                           batch_size=cfg.train.batch_size),
+            # label-free policy selection (train.select_every): the policy whose reward stands out most
+            select=(lambda p, snr=signal_to_noise(seed): -snr(p)) if cfg.train.select_every else None,
         )
         methods.append(Method(variant.name, pi, build("detector", cfg.test.detector), cfg.test.feature, seed=seed))
 
-    # InterSAD-R (search): the open-loop probe whose reward stands out most against the spread of
-    # the normal training fleet (SignalToNoise, label-free), found by InterSAD-T's probe search.
+    # InterSAD-R (search): the open-loop probe of the best signal-to-noise, found by InterSAD-T's search.
     # For robot fleets; an open-loop probe cannot read a user's profile (see the README).
     if cfg.baselines.search:
         for seed in run.training_seeds():
-            normal = systems(cfg.train.num_systems, 0.0, cfg.anomaly.strengths[0], seed)  # probed all at once
             found = run.search("InterSAD-R (search)", seed=seed, horizon=T, action_dim=action_dim,
-                               objective=SignalToNoise(normal, feature=cfg.test.feature, seed=seed))
+                               objective=signal_to_noise(seed))
             methods.append(Method("InterSAD-R (search)", found.probe, build("detector", cfg.test.detector),
                                   cfg.test.feature, seed=seed))
 

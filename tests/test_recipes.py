@@ -96,7 +96,7 @@ def test_intersad_r_smoke(tmp_path):
 @pytest.mark.slow
 def test_intersad_r_on_robots_adds_the_searched_probe(tmp_path):
     run_recipe("intersad_r.py", "env=cheetah_reward", "preset=smoke", f"run_dir={tmp_path}", "baselines.ablations=[]",
-               "baselines.rra=false", "train.seeds=2")
+               "baselines.rra=false", "train.seeds=2", "train.select_every=5")
     results = json.loads((tmp_path / "results.json").read_text())
     assert [r["reward_scale"] for r in results["runs"]] == [1.1, 1.2, 1.5]
     for r in results["runs"]:
@@ -104,6 +104,8 @@ def test_intersad_r_on_robots_adds_the_searched_probe(tmp_path):
         assert [p["seed"] for p in r["methods"]["InterSAD-R (search)"]["per_seed"]] == [0, 1]
     for seed in (0, 1):  # each seed's search checkpointed, so a rerun resumes it
         assert (tmp_path / "checkpoints" / "intersad_r_search" / f"seed{seed}" / "search.pt").exists()
+    state = torch.load(tmp_path / "checkpoints" / "intersad_r" / "seed0" / "checkpoint.pt", weights_only=False)
+    assert state["extra"]["selection"]["iteration"] in (5, 10, 15, 20)  # chosen by the signal-to-noise
 
 
 @pytest.mark.slow

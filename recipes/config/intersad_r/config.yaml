@@ -25,7 +25,7 @@ train:
   grad_clip: 0.1
   explore_std: ${env.explore_std}  # Gaussian noise on the training probes' actions (SEN uses the noise-free ones)
   checkpoint_every: 250
-  select_every: 0    # label-free policy selection (intersad_t); not used by InterSAD-R
+  select_every: 0    # iterations between label-free policy selections: the reward's signal-to-noise (0: the last policy)
   snapshot_every: 0  # iterations between weight snapshots for learning curves (0: none)
   log_every: 10
 
