@@ -153,7 +153,7 @@ class SensitivityProxy:
 
 
 class SignalToNoise:
-    """How revealing an open-loop probe is of a miscalibrated sensor, label-free: over a fleet of
+    """How revealing a probe is of a miscalibrated sensor, label-free: over a fleet of
     normal systems, each step's squared typical response over its squared spread, averaged over
     the steps.
 

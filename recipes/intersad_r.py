@@ -5,9 +5,10 @@
     python recipes/intersad_r.py env=cheetah_reward                # robots with a miscalibrated reward sensor
     python recipes/intersad_r.py preset=smoke run_dir=/tmp/smoke
 
-Reads top to bottom: config, fleets, models, training of InterSAD-R and its ablation, evaluation of
-every method for each anomaly strength (fake-click ratio a, or a reward bias), report. It shares
-every loop with ``intersad_t.py``; the two differ in their components.
+Reads top to bottom: config, fleets, models, training of InterSAD-R and its ablation, on robot
+fleets the searched probe (InterSAD-R (search)), evaluation of every method for each anomaly
+strength (fake-click ratio a, or a reward sensor's scale or bias), report. It shares every loop
+with ``intersad_t.py``; the two differ in their components.
 """
 
 import hydra
