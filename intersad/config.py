@@ -16,6 +16,7 @@ import sys
 from typing import Callable
 
 from omegaconf import DictConfig, ListConfig, OmegaConf
+from omegaconf.errors import InterpolationResolutionError
 
 Rule = Callable[[object], "str | None"]  # the value -> what is wrong with it, or None
 
@@ -123,7 +124,11 @@ def validate(cfg: DictConfig, rules: dict[str, Rule], checks: tuple[Callable[[Di
     Raises ``ConfigError("key=value: what is wrong")`` at the first bad value. A key missing from
     ``cfg``, or left at ``???``, is an error too: a rule exists because the recipe reads the key.
     """
-    for key in sorted(OmegaConf.missing_keys(cfg)):
+    try:
+        missing = sorted(OmegaConf.missing_keys(cfg))  # reads every value, resolving each ${...}
+    except InterpolationResolutionError as e:  # e.g. ${env.search}, from an env config that sets none
+        raise ConfigError(f"{e.full_key}: {str(e).splitlines()[0]}: set it in the config or on the command") from e
+    for key in missing:
         raise ConfigError(f"{key}: must be given (it has no default): add {key}=... to the command")
     for key, rule in rules.items():
         value = OmegaConf.select(cfg, key, default=_MISSING)

@@ -104,6 +104,7 @@ BAD = [
     ("intersad_r", "env=virtualtaobao", "env.weights_dir: must be given"),
     ("intersad_r", "env=cheetah_reward env.reward_anomaly=offset", "env.reward_anomaly=offset: unknown reward_anomaly"),
     ("intersad_r", "env.simulator=taobao", "env.simulator=taobao: unknown users 'taobao'"),
+    ("intersad_r", "env=cheetah_reward ~env.search", "baselines.search: Interpolation key 'env.search' not found"),
 ]
 
 
