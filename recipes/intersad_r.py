@@ -52,7 +52,6 @@ RULES = {
     "baselines.ablations": subset("sen"), "baselines.search": boolean,
     "search.initial": integer(min=1), "search.generations": integer(min=0), "search.population": integer(min=1),
     "search.elites": integer(min=1), "search.mutation_std": number(min=0, open_min=True),
-    "search.finalists": integer(min=0),
 }
 
 

@@ -62,8 +62,7 @@ search:              # InterSAD-R (search)'s probe: InterSAD-T's evolution strat
   generations: 20
   population: 12       # children per generation
   elites: 4            # best sequences so far that are mutated
-  mutation_std: 0.2
-  finalists: 0         # no validators here: the objective is scored on the whole normal training fleet
+  mutation_std: 0.2    # (no finalists re-scored: the objective reads the whole normal training fleet)
 
 baselines:
   search: ${env.search}  # InterSAD-R (search): set by the env (robot fleets: true; users: false)
