@@ -1,13 +1,21 @@
 """The sensitivity proxy: its perturbations touch what they say, its score measures what it says."""
 
+import json
+import subprocess
+import sys
+from pathlib import Path
+
 import mujoco
 import numpy as np
 import pytest
 
+from benchmarks.calibrate_proxy import widened, width_at
 from components.bodies import CHEETAH
 from components.detectors import LOF, IForest
 from intersad.probes import SharedRandomSequence
 from intersad.sensitivity import PerturbationRanges, SensitivityProxy, random_perturbation
+
+ROOT = Path(__file__).resolve().parents[1]
 
 OFF = dict(radius=None, density=None, gear=None, damping=None)
 
@@ -75,3 +83,17 @@ def test_proxy_refuses_an_empty_fleet_or_no_kind():
         SensitivityProxy(CHEETAH, num_normal=5, per_group=1, detectors={"iforest": IForest(), "bogus": object()})
     with pytest.raises(ValueError, match="PerturbationRanges.gear"):
         PerturbationRanges(gear=(1.2, 0.8))
+
+
+def test_the_proxy_calibration_finds_the_width_of_the_target_median():
+    assert widened("damping", 1) == (0.5, 2.0) and widened("damping", 2) == (0.25, 4.0)
+    assert width_at(0.7, {1: 0.6, 4: 0.8}) == 2.0  # halfway on a log scale between 1 and 4
+    assert width_at(0.7, {1: 0.8, 2: 0.9}) is None  # nothing brackets it
+    out = subprocess.run([sys.executable, "benchmarks/calibrate_proxy.py", "--body", "cheetah", "--widths", "1", "4",
+                          "--sequences", "1"], capture_output=True, text=True, timeout=300,
+                         cwd=ROOT)
+    assert out.returncode == 0, out.stderr[-2000:]
+    result = json.loads(out.stdout.strip().splitlines()[-1])
+    assert set(result["kinds"]) == {"radius", "density", "gear", "damping"}
+    radius = result["kinds"]["radius"]["widths"]
+    assert radius["4.0"][0] > radius["1.0"][0]  # wider perturbations are easier to see

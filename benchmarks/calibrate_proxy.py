@@ -1,0 +1,103 @@
+"""How visible each kind of the sensitivity proxy's random defects is to random probing, per body.
+
+    python benchmarks/calibrate_proxy.py --body cheetah                  # widths 0.5, 1, 2, 4 of today's ranges
+    python benchmarks/calibrate_proxy.py --body ant --widths 1 2 --sequences 4
+
+For each perturbation kind (radius, density, gear, damping) and width w: a proxy of that kind alone
+(``intersad.sensitivity.SensitivityProxy``, the recipe's sizes: 450 nominal bodies, two random defects
+of 50; the body preset's observation noise; seed ``--seed``) whose range is the default
+``PerturbationRanges`` range widened on a log scale, ``(low ** w, high ** w)``; it scores
+``--sequences`` shared random sequences (``SharedRandomSequence(T, action_dim, seed=1000 + k)``, the
+proxy's iForest on the response). Prints one line per kind and width (median and best ROC-AUC), then
+per kind the width at which the median reaches ``--target`` (interpolated between the two widths that
+bracket it, on a log scale) and the range it gives, as ``proxy.<kind>=[low,high]`` overrides for
+``recipes/intersad_t.py``. The last line is a JSON object with every score.
+
+A kind whose median sits near .5 adds noise to the proxy's mean, one near 1 adds nothing that tells
+probes apart: calibrated to a median of ~.7, as the unseen defects were (``calibrate_defects.py``),
+every kind informs the search. Label-free: only the nominal body and its own random defects are read.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import warnings
+from pathlib import Path
+
+import numpy as np
+import torch
+
+sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
+
+from benchmarks.calibrate_defects import OBS_NOISE  # noqa: E402
+from components import registry  # noqa: E402
+from intersad.probes import SharedRandomSequence  # noqa: E402
+from intersad.sensitivity import KINDS, PerturbationRanges, SensitivityProxy  # noqa: E402
+
+
+def widened(kind: str, width: float) -> tuple[float, float]:
+    """The default range of ``kind`` widened by ``width`` on a log scale."""
+    low, high = getattr(PerturbationRanges(), kind)
+    return round(low ** width, 3), round(high ** width, 3)
+
+
+def medians(body: str, kind: str, widths, sequences: int, seed: int, horizon: int = 10) -> dict[float, list[float]]:
+    """``{width: [ROC-AUC of each random sequence]}`` on a proxy of ``kind`` alone."""
+    out = {}
+    for w in widths:
+        ranges = PerturbationRanges(**{k: (widened(kind, w) if k == kind else None) for k in KINDS})
+        proxy = SensitivityProxy(registry.body(body), ranges=ranges, detectors=registry.detectors(["iforest"]),
+                                 feature="response", seed=seed, obs_noise=OBS_NOISE[body], horizon=horizon)
+        action_dim = proxy.fleet.action_spec.shape[-1]
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore")  # an unstable system is scored from its frozen state
+            out[w] = [float(proxy(SharedRandomSequence(horizon, action_dim, seed=1000 + k))) for k in range(sequences)]
+    return out
+
+
+def width_at(target: float, med: dict[float, float]) -> float | None:
+    """The width whose median reaches ``target``, interpolated on a log scale; None if none brackets it."""
+    ws = sorted(med)
+    for a, b in zip(ws, ws[1:]):
+        if min(med[a], med[b]) <= target <= max(med[a], med[b]) and med[a] != med[b]:
+            t = (target - med[a]) / (med[b] - med[a])
+            return round(math.exp(math.log(a) + t * (math.log(b) - math.log(a))), 2)
+    return None
+
+
+def main(argv=None) -> dict:
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--body", required=True, choices=sorted(OBS_NOISE))
+    parser.add_argument("--widths", type=float, nargs="+", default=[0.5, 1, 2, 4])
+    parser.add_argument("--sequences", type=int, default=10)
+    parser.add_argument("--target", type=float, default=0.7, help="the median ROC-AUC a calibrated kind reaches")
+    parser.add_argument("--seed", type=int, default=4242, help="the proxy's seed (apart from every recipe's)")
+    args = parser.parse_args(argv)
+    torch.set_num_threads(1)  # as the recipes
+
+    results, overrides = {}, []
+    for kind in KINDS:
+        scores = medians(args.body, kind, args.widths, args.sequences, args.seed)
+        med = {w: float(np.median(v)) for w, v in scores.items()}
+        for w, v in scores.items():
+            print(f"{kind:8s} width {w:<5g} range {list(widened(kind, w))}  median {med[w]:.3f}  best {max(v):.3f}")
+        w = width_at(args.target, med)
+        results[kind] = {"widths": {str(k): [round(x, 4) for x in v] for k, v in scores.items()}, "width_at_target": w,
+                         "range_at_target": None if w is None else list(widened(kind, w))}
+        if w is not None:
+            overrides.append(f"proxy.{kind}=[{','.join(map(str, widened(kind, w)))}]")
+    for kind, r in results.items():
+        found = "no width brackets it" if r["width_at_target"] is None else \
+            f"width {r['width_at_target']}: range {r['range_at_target']}"
+        print(f"{kind:8s} median {args.target} at {found}")
+    print("overrides:", " ".join(overrides))
+    out = {"body": args.body, "target": args.target, "sequences": args.sequences, "kinds": results}
+    print(json.dumps(out))
+    return out
+
+
+if __name__ == "__main__":
+    main()
