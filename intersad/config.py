@@ -195,6 +195,12 @@ def recipe_rules(*, features) -> dict[str, Rule]:
     }
 
 
+#: the probe search's schedule (``intersad.probe_search.SearchSchedule``), in each recipe that searches
+SEARCH_RULES: dict[str, Rule] = {
+    "search.initial": integer(min=1), "search.generations": integer(min=0), "search.population": integer(min=1),
+    "search.elites": integer(min=1), "search.mutation_std": number(min=0, open_min=True),
+}
+
 MIN_TEST_ANOMALIES = 5
 
 

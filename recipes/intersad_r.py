@@ -11,6 +11,8 @@ strength (fake-click ratio a, or a reward sensor's scale or bias), report. It sh
 with ``intersad_t.py``; the two differ in their components.
 """
 
+import functools
+
 import hydra
 from omegaconf import DictConfig, OmegaConf
 from tensordict.nn import TensorDictSequential
@@ -21,6 +23,7 @@ from components.registry import build, rule
 from components.rra import RRA, env_pull
 from intersad import keys
 from intersad.config import (
+    SEARCH_RULES,
     ConfigError,
     batch_fits_fleet,
     boolean,
@@ -49,9 +52,7 @@ RULES = {
     "model.reward_hidden": integer(min=1), "sen.form": choice(*SEN_FORMS), "sen.target": choice("reward", "embedding"),
     "sen.relative_eps": number(min=0, open_min=True),
     "baselines.random": boolean, "baselines.rra": boolean, "baselines.rra_rounds": integer(min=1),
-    "baselines.ablations": subset("sen"), "baselines.search": boolean,
-    "search.initial": integer(min=1), "search.generations": integer(min=0), "search.population": integer(min=1),
-    "search.elites": integer(min=1), "search.mutation_std": number(min=0, open_min=True),
+    "baselines.ablations": subset("sen"), "baselines.search": boolean, **SEARCH_RULES,
 }
 
 
@@ -89,6 +90,7 @@ def main(cfg: DictConfig) -> None:
 
     # How revealing a probe is of a miscalibrated reward, label-free: the reward's signal-to-noise
     # over the whole normal training fleet (intersad/sensitivity.py).
+    @functools.cache  # one normal fleet per seed, shared by the selection of every variant and the search
     def signal_to_noise(seed):
         normal = systems(cfg.train.num_systems, 0.0, cfg.anomaly.strengths[0], seed)  # probed all at once
         return SignalToNoise(normal, feature=cfg.test.feature, seed=seed)

@@ -17,6 +17,7 @@ from components import registry
 from components.registry import build, rule
 from intersad.body_contract import MASS_MODES, RESETS
 from intersad.config import (
+    SEARCH_RULES,
     ConfigError,
     batch_fits_fleet,
     body_files,
@@ -51,9 +52,7 @@ RULES = {
     "test.obs_noise": optional(numbers(min_len=1, min=0)), "test.embedding": boolean,
     "env.obs_noise": number(min=0), "env.control_timestep": optional(number(min=0, open_min=True)),
     "train.anomaly_ratio": number(min=0, max=1, open_max=True),
-    "search.initial": integer(min=1), "search.generations": integer(min=0), "search.population": integer(min=1),
-    "search.elites": integer(min=1), "search.mutation_std": number(min=0, open_min=True),
-    "search.finalists": integer(min=0), "proxy.validation": integer(min=0),
+    **SEARCH_RULES, "search.finalists": integer(min=0), "proxy.validation": integer(min=0),
     "proxy.num_normal": integer(min=2), "proxy.per_group": integer(min=1), "proxy.draws": integer(min=1),
     **{f"proxy.{kind}": optional(interval) for kind in KINDS},
     "proxy.detectors": rule("detector", many=True), "proxy.seed_offset": integer(min=0),
