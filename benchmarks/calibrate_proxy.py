@@ -2,6 +2,7 @@
 
     python benchmarks/calibrate_proxy.py --body cheetah                  # widths 0.5, 1, 2, 4 of today's ranges
     python benchmarks/calibrate_proxy.py --body ant --widths 1 2 --sequences 4
+    python benchmarks/calibrate_proxy.py --body path/to/robot.xml --obs-noise 0.02 --control-timestep 0.02
 
 For each perturbation kind (radius, density, gear, damping) and width w: a proxy of that kind alone
 (``intersad.sensitivity.SensitivityProxy``, the recipe's sizes: 450 nominal bodies, two random defects
@@ -11,7 +12,8 @@ of 50; the body preset's observation noise; seed ``--seed``) whose range is the 
 proxy's iForest on the response). Prints one line per kind and width (median and best ROC-AUC), then
 per kind the width at which the median reaches ``--target`` (interpolated between the two widths that
 bracket it, on a log scale) and the range it gives, as ``proxy.<kind>=[low,high]`` overrides for
-``recipes/intersad_t.py``. The last line is a JSON object with every score.
+``recipes/intersad_t.py`` and as a ``proxy:`` block for a body preset (the shipped bodies' presets in
+``recipes/config/intersad_t/body/`` hold theirs). The last line is a JSON object with every score.
 
 A kind whose median sits near .5 adds noise to the proxy's mean, one near 1 adds nothing that tells
 probes apart: calibrated to a median of ~.7, as the unseen defects were (``calibrate_defects.py``),
@@ -35,7 +37,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from benchmarks.calibrate_defects import OBS_NOISE  # noqa: E402
 from components import registry  # noqa: E402
 from intersad.probes import SharedRandomSequence  # noqa: E402
-from intersad.sensitivity import KINDS, PerturbationRanges, SensitivityProxy  # noqa: E402
+from intersad.sensitivity import KINDS, NoElement, PerturbationRanges, SensitivityProxy  # noqa: E402
 
 
 def widened(kind: str, width: float) -> tuple[float, float]:
@@ -44,13 +46,15 @@ def widened(kind: str, width: float) -> tuple[float, float]:
     return round(low ** width, 3), round(high ** width, 3)
 
 
-def medians(body: str, kind: str, widths, sequences: int, seed: int, horizon: int = 10) -> dict[float, list[float]]:
-    """``{width: [ROC-AUC of each random sequence]}`` on a proxy of ``kind`` alone."""
+def medians(body, kind: str, widths, sequences: int, seed: int, horizon: int = 10, **proxy_kwargs
+            ) -> dict[float, list[float]]:
+    """``{width: [ROC-AUC of each random sequence]}`` on a proxy of ``kind`` alone (``proxy_kwargs``:
+    its sizes and the protocol's ``obs_noise``, ``control_timestep``...)."""
     out = {}
     for w in widths:
         ranges = PerturbationRanges(**{k: (widened(kind, w) if k == kind else None) for k in KINDS})
         proxy = SensitivityProxy(registry.body(body), ranges=ranges, detectors=registry.detectors(["iforest"]),
-                                 feature="response", seed=seed, obs_noise=OBS_NOISE[body], horizon=horizon)
+                                 feature="response", seed=seed, horizon=horizon, **proxy_kwargs)
         action_dim = proxy.fleet.action_spec.shape[-1]
         with warnings.catch_warnings():
             warnings.simplefilter("ignore")  # an unstable system is scored from its frozen state
@@ -70,17 +74,37 @@ def width_at(target: float, med: dict[float, float]) -> float | None:
 
 def main(argv=None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--body", required=True, choices=sorted(OBS_NOISE))
+    parser.add_argument("--body", required=True,
+                        help=f"a shipped body ({', '.join(sorted(OBS_NOISE))}) or an MJCF file")
+    parser.add_argument("--obs-noise", type=float, default=None,
+                        help="the test fleets' observation noise (default: the body preset's; needed for a file)")
+    parser.add_argument("--control-timestep", type=float, default=None,
+                        help="seconds per action (default: the body's own, as the recipe's env.control_timestep=null)")
     parser.add_argument("--widths", type=float, nargs="+", default=[0.5, 1, 2, 4])
     parser.add_argument("--sequences", type=int, default=10)
     parser.add_argument("--target", type=float, default=0.7, help="the median ROC-AUC a calibrated kind reaches")
     parser.add_argument("--seed", type=int, default=4242, help="the proxy's seed (apart from every recipe's)")
+    parser.add_argument("--num-normal", type=int, default=450, help="the proxy's nominal bodies (the recipe's)")
+    parser.add_argument("--per-group", type=int, default=50, help="bodies carrying each random defect (the recipe's)")
     args = parser.parse_args(argv)
+    try:
+        registry.body(args.body)
+    except (ValueError, FileNotFoundError) as e:
+        parser.error(f"--body {args.body}: {e}")
+    noise = OBS_NOISE.get(args.body) if args.obs_noise is None else args.obs_noise
+    if noise is None:
+        parser.error(f"--obs-noise is needed for --body {args.body} (the noise its test fleets will have)")
+    fleet = {"obs_noise": noise, "control_timestep": args.control_timestep, "num_normal": args.num_normal,
+             "per_group": args.per_group}
     torch.set_num_threads(1)  # as the recipes
 
     results, overrides = {}, []
     for kind in KINDS:
-        scores = medians(args.body, kind, args.widths, args.sequences, args.seed)
+        try:
+            scores = medians(args.body, kind, args.widths, args.sequences, args.seed, **fleet)
+        except NoElement:
+            print(f"{kind:8s} the body has no element of this kind: the proxy leaves it out")
+            continue
         med = {w: float(np.median(v)) for w, v in scores.items()}
         for w, v in scores.items():
             print(f"{kind:8s} width {w:<5g} range {list(widened(kind, w))}  median {med[w]:.3f}  best {max(v):.3f}")
@@ -94,6 +118,8 @@ def main(argv=None) -> dict:
             f"width {r['width_at_target']}: range {r['range_at_target']}"
         print(f"{kind:8s} median {args.target} at {found}")
     print("overrides:", " ".join(overrides))
+    block = [f"  {kind}: {r['range_at_target']}\n" for kind, r in results.items() if r["range_at_target"] is not None]
+    print("as a body preset's block:\nproxy:\n" + "".join(block), end="")
     out = {"body": args.body, "target": args.target, "sequences": args.sequences, "kinds": results}
     print(json.dumps(out))
     return out

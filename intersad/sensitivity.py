@@ -31,6 +31,10 @@ from intersad.spec_edits import Defect, SpecEdit
 KINDS = ("radius", "density", "gear", "damping")  # the perturbation kinds, in the order they are drawn
 
 
+class NoElement(ValueError):
+    """A proxy whose ranges perturb nothing of its body (no element of any kind asked for)."""
+
+
 @dataclass(frozen=True)
 class PerturbationRanges:
     """Multiplicative ranges ``(low, high)`` of the proxy's perturbations, drawn uniformly per element.
@@ -113,7 +117,7 @@ class SensitivityProxy:
         targets = _targets(body.spec())
         kinds = [k for k in KINDS if getattr(ranges, k) and targets[k][2]]
         if not kinds:
-            raise ValueError(f"SensitivityProxy: body {body.name!r} has no element that {ranges} perturbs")
+            raise NoElement(f"SensitivityProxy: body {body.name!r} has no element that {ranges} perturbs")
         rng = np.random.default_rng([seed, 7919])
         systems, group_of, self.groups = [None] * num_normal, [-1] * num_normal, []
         for kind in kinds:

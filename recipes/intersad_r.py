@@ -1,7 +1,7 @@
 """InterSAD-R: learn a probing policy that exposes systems with anomalous rewards.
 
     python recipes/intersad_r.py                                   # built-in synthetic users
-    python recipes/intersad_r.py env=virtualtaobao env.weights_dir=../shared/virtualtaobao
+    python recipes/intersad_r.py env=virtualtaobao env.weights_dir=DIR      # DIR: VirtualTaobao's model files
     python recipes/intersad_r.py env=cheetah_reward                # robots with a miscalibrated reward sensor
     python recipes/intersad_r.py preset=smoke run_dir=/tmp/smoke
 

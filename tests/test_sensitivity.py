@@ -97,3 +97,23 @@ def test_the_proxy_calibration_finds_the_width_of_the_target_median():
     assert set(result["kinds"]) == {"radius", "density", "gear", "damping"}
     radius = result["kinds"]["radius"]["widths"]
     assert radius["4.0"][0] > radius["1.0"][0]  # wider perturbations are easier to see
+
+
+def test_calibrate_proxy_reads_a_body_file_and_leaves_out_a_kind_it_lacks(tmp_path):
+    from tests.test_screening import write_arm
+
+    arm = write_arm(tmp_path / "arm.xml")
+    arm.write_text(arm.read_text().replace('damping="0.1"', 'damping="0"'))  # no damped joint
+    args = [sys.executable, "benchmarks/calibrate_proxy.py", "--body", str(arm), "--widths", "1", "4",
+            "--sequences", "1", "--num-normal", "45", "--per-group", "5"]
+    refused = subprocess.run(args, capture_output=True, text=True, timeout=300, cwd=ROOT)
+    assert refused.returncode == 2 and "--obs-noise is needed" in refused.stderr
+    out = subprocess.run(args + ["--obs-noise", "0.01"], capture_output=True, text=True, timeout=300, cwd=ROOT)
+    assert out.returncode == 0, out.stderr[-2000:]
+    assert "damping  the body has no element of this kind" in out.stdout
+    result = json.loads(out.stdout.strip().splitlines()[-1])
+    assert set(result["kinds"]) == {"radius", "density", "gear"}
+    assert all(len(v) == 1 for r in result["kinds"].values() for v in r["widths"].values())
+    missing = subprocess.run(args[:3] + [str(tmp_path / "none.xml"), "--obs-noise", "0.01"], capture_output=True,
+                             text=True, timeout=300, cwd=ROOT)
+    assert missing.returncode == 2 and "none.xml" in missing.stderr
