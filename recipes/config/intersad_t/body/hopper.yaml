@@ -12,3 +12,11 @@ model:
 train:
   iterations: 2000
   warmup: 500
+# The proxy's ranges, calibrated so that random sequences reveal each kind at a median ROC-AUC of ~.7:
+# config.yaml's generic ranges widened on a log scale by 4.5 / 1.8 / 1.25 / 3.5 (radius / density / gear /
+# damping), read off python benchmarks/calibrate_proxy.py --body hopper (README "A calibrated proxy").
+proxy:
+  radius: [0.794, 1.245]
+  density: [0.669, 1.494]
+  gear: [0.816, 1.191]
+  damping: [0.088, 11.31]
