@@ -36,6 +36,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from benchmarks.calibrate_defects import OBS_NOISE  # noqa: E402
 from components import registry  # noqa: E402
+from intersad.body_contract import Body  # noqa: E402
 from intersad.probes import SharedRandomSequence  # noqa: E402
 from intersad.sensitivity import KINDS, NoElement, PerturbationRanges, SensitivityProxy  # noqa: E402
 
@@ -46,14 +47,14 @@ def widened(kind: str, width: float) -> tuple[float, float]:
     return round(low ** width, 3), round(high ** width, 3)
 
 
-def medians(body, kind: str, widths, sequences: int, seed: int, horizon: int = 10, **proxy_kwargs
+def medians(body: Body, kind: str, widths, sequences: int, seed: int, horizon: int = 10, **proxy_kwargs
             ) -> dict[float, list[float]]:
     """``{width: [ROC-AUC of each random sequence]}`` on a proxy of ``kind`` alone (``proxy_kwargs``:
     its sizes and the protocol's ``obs_noise``, ``control_timestep``...)."""
     out = {}
     for w in widths:
         ranges = PerturbationRanges(**{k: (widened(kind, w) if k == kind else None) for k in KINDS})
-        proxy = SensitivityProxy(registry.body(body), ranges=ranges, detectors=registry.detectors(["iforest"]),
+        proxy = SensitivityProxy(body, ranges=ranges, detectors=registry.detectors(["iforest"]),
                                  feature="response", seed=seed, horizon=horizon, **proxy_kwargs)
         action_dim = proxy.fleet.action_spec.shape[-1]
         with warnings.catch_warnings():
@@ -88,20 +89,20 @@ def main(argv=None) -> dict:
     parser.add_argument("--per-group", type=int, default=50, help="bodies carrying each random defect (the recipe's)")
     args = parser.parse_args(argv)
     try:
-        registry.body(args.body)
+        body = registry.body(args.body)  # built once: every kind and width probes the same body
     except (ValueError, FileNotFoundError) as e:
         parser.error(f"--body {args.body}: {e}")
     noise = OBS_NOISE.get(args.body) if args.obs_noise is None else args.obs_noise
     if noise is None:
         parser.error(f"--obs-noise is needed for --body {args.body} (the noise its test fleets will have)")
-    fleet = {"obs_noise": noise, "control_timestep": args.control_timestep, "num_normal": args.num_normal,
+    proxy_kwargs = {"obs_noise": noise, "control_timestep": args.control_timestep, "num_normal": args.num_normal,
              "per_group": args.per_group}
     torch.set_num_threads(1)  # as the recipes
 
     results, overrides = {}, []
     for kind in KINDS:
         try:
-            scores = medians(args.body, kind, args.widths, args.sequences, args.seed, **fleet)
+            scores = medians(body, kind, args.widths, args.sequences, args.seed, **proxy_kwargs)
         except NoElement:
             print(f"{kind:8s} the body has no element of this kind: the proxy leaves it out")
             continue
