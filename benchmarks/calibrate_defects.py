@@ -31,6 +31,7 @@ from pathlib import Path
 
 import numpy as np
 import torch
+from omegaconf import OmegaConf
 from sklearn.metrics import roc_auc_score
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
@@ -42,15 +43,22 @@ from intersad.evaluation import Method, probe, score  # noqa: E402
 from intersad.probes import SharedRandomSequence  # noqa: E402
 from intersad.spec_edits import Defect, defect_from_config  # noqa: E402
 
-# Observation noise of each body's preset (recipes/config/intersad_t/body/*.yaml, Table I).
-OBS_NOISE = {"cheetah": 0.02, "walker": 0.05, "hopper": 0.05, "quadruped": 0.04, "ant": 0.04}
+BODY_PRESETS = Path(__file__).resolve().parents[1] / "recipes" / "config" / "intersad_t" / "body"
+
+
+def preset_obs_noise(body: str) -> float | None:
+    """The observation noise of a shipped body's preset (``recipes/config/intersad_t/body/<body>.yaml``,
+    Table I); None for a body without one (an MJCF file)."""
+    if body not in registry.BODIES:
+        return None
+    return float(OmegaConf.load(BODY_PRESETS / f"{body}.yaml").env.obs_noise)
 
 
 def aucs(body: str, defect: Defect, sequences: int, systems: int, anomaly_ratio: float, horizon: int,
          seed: int, obs_noise: float | None = None, detector: str = "iforest",
          feature: str = "response") -> list[float]:
     """ROC-AUC of RS-<detector> for sequences 0..sequences-1, each on its own test fleet."""
-    noise = OBS_NOISE[body] if obs_noise is None else obs_noise
+    noise = preset_obs_noise(body) if obs_noise is None else obs_noise
     out = []
     for k in range(sequences):
         fleet = registry.make_fleet(body, num_systems=systems, anomaly_ratio=anomaly_ratio, defect=defect,

@@ -34,7 +34,7 @@ import torch
 
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
-from benchmarks.calibrate_defects import OBS_NOISE  # noqa: E402
+from benchmarks.calibrate_defects import preset_obs_noise  # noqa: E402
 from components import registry  # noqa: E402
 from intersad.body_contract import Body  # noqa: E402
 from intersad.probes import SharedRandomSequence  # noqa: E402
@@ -76,7 +76,7 @@ def width_at(target: float, med: dict[float, float]) -> float | None:
 def main(argv=None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--body", required=True,
-                        help=f"a shipped body ({', '.join(sorted(OBS_NOISE))}) or an MJCF file")
+                        help=f"a shipped body ({', '.join(registry.BODIES)}) or an MJCF file")
     parser.add_argument("--obs-noise", type=float, default=None,
                         help="the test fleets' observation noise (default: the body preset's; needed for a file)")
     parser.add_argument("--control-timestep", type=float, default=None,
@@ -92,7 +92,7 @@ def main(argv=None) -> dict:
         body = registry.body(args.body)  # built once: every kind and width probes the same body
     except (ValueError, FileNotFoundError) as e:
         parser.error(f"--body {args.body}: {e}")
-    noise = OBS_NOISE.get(args.body) if args.obs_noise is None else args.obs_noise
+    noise = preset_obs_noise(args.body) if args.obs_noise is None else args.obs_noise
     if noise is None:
         parser.error(f"--obs-noise is needed for --body {args.body} (the noise its test fleets will have)")
     proxy_kwargs = {"obs_noise": noise, "control_timestep": args.control_timestep, "num_normal": args.num_normal,
