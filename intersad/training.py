@@ -261,7 +261,8 @@ class _Loop:
         # device given: the collector then skips a device cast of its whole tensordict on every step; every
         # batch is one whole probe per system, so trajectory ids are not needed (and cost a copy per step)
         collector = Collector(self.env, self.policy, frames_per_batch=frames, total_frames=frames * remaining,
-                              trust_policy=True, device=self.env.device, track_traj_ids=False)
+                              trust_policy=True, device=self.env.device, track_traj_ids=False,
+                              auto_register_policy_transforms=False)  # policies here keep no state across steps
         if start:  # building the collector ran the policy once (exploration noise and all): back to the checkpoint's
             torch.set_rng_state((saved if self.K == 1 else saved["members"][0])["torch_rng"])
         label = self.members[0].name if self.K == 1 else f"{self.members[0].name} x{self.K}"
