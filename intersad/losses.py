@@ -65,11 +65,13 @@ class SENLoss(LossModule):
       population batch variance of the embedding, averaged over time and dimensions, i.e.
       ``mean_i ||u_i - u_c||_2^2 / D``.
     - ``"relative"`` (not in the paper; for ``embedding_key=keys.REWARD_PRED``): the variance of
-      each coordinate relative to its squared mean, ``mean_d var_i(u_id) / (u_cd^2 + eps)``,
+      each coordinate relative to its squared mean, ``mean_d (var_i(u_id) + eps) / (u_cd^2 + eps)``,
       averaged over the D coordinates (time steps). The variance forms have a degenerate
       minimum where no system responds at all (every user gets 0 clicks: zero spread, but a
-      faked click fewer leaves no trace); normalising by the squared mean removes it and
-      leaves the minima where every system gives the same non-zero response.
+      faked click fewer leaves no trace). ``var / (mean^2 + eps)`` alone keeps it (0 / eps = 0:
+      trained so, the synthetic users' first pages went to 0 clicks); with eps in the numerator a
+      step nobody responds to scores 1, as much as a response whose spread equals its mean, and
+      the minima are where every system gives the same non-zero response.
 
     Output: ``keys.LOSS_SEN`` (differentiable scalar) and ``"embedding_spread"`` =
     ``mean_i ||u_i - u_c||_2^2`` (detached, the same quantity whatever the form, for logging).
@@ -125,7 +127,8 @@ class SENLoss(LossModule):
         if self.form == "norm":
             loss = torch.linalg.vector_norm(deviation, dim=-1).mean()
         elif self.form == "relative":
-            loss = (deviation.pow(2).mean(0) / (u.mean(0).pow(2) + self.relative_eps)).mean()
+            eps = self.relative_eps  # in the numerator too: a step nobody responds to scores 1, not 0
+            loss = ((deviation.pow(2).mean(0) + eps) / (u.mean(0).pow(2) + eps)).mean()
         else:
             loss = deviation.pow(2).mean()
         spread = deviation.detach().pow(2).sum(-1).mean()

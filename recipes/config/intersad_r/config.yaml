@@ -41,9 +41,9 @@ model:
   reward_hidden: 256  # the reward decoder's LSTM (the authors': 256)
 
 sen:
-  form: relative     # relative (var / mean^2: a probe nobody responds to is not neutral) | variance | norm
+  form: relative     # relative ((var + eps) / (mean^2 + eps): a probe nobody responds to is not neutral) | variance | norm
   target: reward     # reward (SEN on the predicted reward, as the authors' code did) | embedding
-  relative_eps: 1.0e-2  # form=relative: var / (mean^2 + eps), eps in squared reward units
+  relative_eps: 1.0e-2  # form=relative: eps in squared reward units
 
 replay:
   capacity: 1000000
