@@ -65,13 +65,14 @@ class SENLoss(LossModule):
       population batch variance of the embedding, averaged over time and dimensions, i.e.
       ``mean_i ||u_i - u_c||_2^2 / D``.
     - ``"relative"`` (not in the paper; for ``embedding_key=keys.REWARD_PRED``): the variance of
-      each coordinate relative to its squared mean, ``mean_d (var_i(u_id) + eps) / (u_cd^2 + eps)``,
+      each coordinate relative to its squared mean, ``mean_d (var_i(u_id) + floor) / (u_cd^2 + eps)``,
       averaged over the D coordinates (time steps). The variance forms have a degenerate
       minimum where no system responds at all (every user gets 0 clicks: zero spread, but a
-      faked click fewer leaves no trace). ``var / (mean^2 + eps)`` alone keeps it (0 / eps = 0:
-      trained so, the synthetic users' first pages went to 0 clicks); with eps in the numerator a
-      step nobody responds to scores 1, as much as a response whose spread equals its mean, and
-      the minima are where every system gives the same non-zero response.
+      faked click fewer leaves no trace). At ``relative_floor=0`` the relative form keeps it at
+      steps nobody responds to (0 / eps = 0); ``relative_floor=eps`` scores such a step 1, as
+      much as a response whose spread equals its mean. (Measured: on the synthetic users the
+      floor kept the first pages from going to 0 clicks; on VirtualTaobao it made three seeds of
+      four settle on a worse probe, so it is a setting of the env.)
 
     Output: ``keys.LOSS_SEN`` (differentiable scalar) and ``"embedding_spread"`` =
     ``mean_i ||u_i - u_c||_2^2`` (detached, the same quantity whatever the form, for logging).
@@ -90,7 +91,7 @@ class SENLoss(LossModule):
     target_embedder_params: TensorDictParams
 
     def __init__(self, policy, embedder, *, form: str = "variance", embedding_key=keys.EMBEDDING,
-                 action_key=keys.ACTION, relative_eps: float = 1e-2):
+                 action_key=keys.ACTION, relative_eps: float = 1e-2, relative_floor: float = 0.0):
         super().__init__()
         if form not in SEN_FORMS:
             raise ValueError(f"form must be one of {SEN_FORMS}, got {form!r}")
@@ -103,8 +104,11 @@ class SENLoss(LossModule):
         _refuse_system_keys(embedder, "embedder")
         if not relative_eps > 0:
             raise ValueError(f"relative_eps must be > 0, got {relative_eps!r}")
+        if not relative_floor >= 0:
+            raise ValueError(f"relative_floor must be >= 0, got {relative_floor!r}")
         self.form = form
         self.relative_eps = float(relative_eps)
+        self.relative_floor = float(relative_floor)
         self.embedding_key = unravel_key(embedding_key)
         self.convert_to_functional(policy, "policy")
         self.convert_to_functional(embedder, "embedder", compare_against=list(policy.parameters()))
@@ -127,8 +131,8 @@ class SENLoss(LossModule):
         if self.form == "norm":
             loss = torch.linalg.vector_norm(deviation, dim=-1).mean()
         elif self.form == "relative":
-            eps = self.relative_eps  # in the numerator too: a step nobody responds to scores 1, not 0
-            loss = ((deviation.pow(2).mean(0) + eps) / (u.mean(0).pow(2) + eps)).mean()
+            numerator = deviation.pow(2).mean(0) + self.relative_floor
+            loss = (numerator / (u.mean(0).pow(2) + self.relative_eps)).mean()
         else:
             loss = deviation.pow(2).mean()
         spread = deviation.detach().pow(2).sum(-1).mean()

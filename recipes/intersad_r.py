@@ -50,7 +50,7 @@ RULES = {
     "env.kind": choice("users", "fleet"), "env.horizon": integer(min=1), "env.obs_noise": number(min=0),
     "train.explore_std": number(min=0), "anomaly.strengths": numbers(min_len=1),
     "model.reward_hidden": integer(min=1), "sen.form": choice(*SEN_FORMS), "sen.target": choice("reward", "embedding"),
-    "sen.relative_eps": number(min=0, open_min=True),
+    "sen.relative_eps": number(min=0, open_min=True), "sen.relative_floor": number(min=0),
     "baselines.random": boolean, "baselines.rra": boolean, "baselines.rra_rounds": integer(min=1),
     "baselines.ablations": subset("sen"), "baselines.search": boolean, **SEARCH_RULES,
 }
@@ -104,10 +104,11 @@ def main(cfg: DictConfig) -> None:
         enc = build("encoder", cfg.model.encoder, hidden=cfg.model.hidden, **sizes)
         dec = build("decoder", cfg.model.decoder, target="reward", hidden=cfg.model.reward_hidden, **sizes)
         if cfg.sen.target == "embedding":
-            sen = SENLoss(pi, enc, form=cfg.sen.form, relative_eps=cfg.sen.relative_eps)
+            sen = SENLoss(pi, enc, form=cfg.sen.form, relative_eps=cfg.sen.relative_eps,
+                          relative_floor=cfg.sen.relative_floor)
         else:  # reward
             sen = SENLoss(pi, TensorDictSequential(enc, dec), form=cfg.sen.form, embedding_key=keys.REWARD_PRED,
-                          relative_eps=cfg.sen.relative_eps)
+                          relative_eps=cfg.sen.relative_eps, relative_floor=cfg.sen.relative_floor)
         collect = pi  # what probes the training fleet: pi, plus Gaussian exploration noise if asked
         if cfg.train.explore_std > 0:  # off at test: evaluation probes deterministically
             collect = TensorDictSequential(pi, AdditiveGaussianModule(

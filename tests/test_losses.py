@@ -107,25 +107,34 @@ def test_sen_forms_match_their_definitions():
     torch.testing.assert_close(variance[keys.LOSS_SEN].detach(), u.var(0, unbiased=False).mean())
     torch.testing.assert_close(norm["embedding_spread"], deviation.pow(2).sum(1).mean())
     relative = SENLoss(policy, encoder, form="relative", relative_eps=0.5)(td)
-    expected = ((u.var(0, unbiased=False) + 0.5) / (u.mean(0).pow(2) + 0.5)).mean()
+    expected = (u.var(0, unbiased=False) / (u.mean(0).pow(2) + 0.5)).mean()
     torch.testing.assert_close(relative[keys.LOSS_SEN].detach(), expected)
+    floored = SENLoss(policy, encoder, form="relative", relative_eps=0.5, relative_floor=0.2)(td)
+    expected = ((u.var(0, unbiased=False) + 0.2) / (u.mean(0).pow(2) + 0.5)).mean()
+    torch.testing.assert_close(floored[keys.LOSS_SEN].detach(), expected)
 
 
-def test_sen_relative_has_no_minimum_where_nobody_responds():
-    """Every user at 0 clicks spreads nothing, yet hides a faked click fewer: the relative form must
-    score it as badly as a response whose spread equals its mean, and a common non-zero one best."""
+def test_sen_relative_with_a_floor_has_no_minimum_where_nobody_responds():
+    """Every user at 0 clicks spreads nothing, yet hides a faked click fewer: with relative_floor = eps
+    the relative form must score it as badly as a response whose spread equals its mean, and a
+    common non-zero one best; without the floor it is a minimum."""
     def constant(reward):  # an embedder whose predicted reward reads the action but ignores it
         return TensorDictModule(lambda a: a[..., :1] * 0 + reward, in_keys=[keys.ACTION], out_keys=[keys.REWARD_PRED])
 
+    def relative(embedder, floor=1e-2):
+        return SENLoss(small_policy(), embedder, form="relative", embedding_key=keys.REWARD_PRED,
+                       relative_floor=floor)(td)[keys.LOSS_SEN]
+
     td = collected()
-    sen = {r: SENLoss(small_policy(), constant(r), form="relative", embedding_key=keys.REWARD_PRED)(td)[keys.LOSS_SEN]
-           for r in (0.0, 2.0)}
+    sen = {r: relative(constant(r)) for r in (0.0, 2.0)}
     torch.testing.assert_close(sen[0.0], torch.tensor(1.0))
     assert sen[2.0] < 0.01
     spread = TensorDictModule(lambda a: a[..., :1] * 0 + torch.arange(B).view(B, 1, 1) % 2 * 2.0,
                               in_keys=[keys.ACTION], out_keys=[keys.REWARD_PRED])  # half at 0, half at 2
-    mixed = SENLoss(small_policy(), spread, form="relative", embedding_key=keys.REWARD_PRED)(td)[keys.LOSS_SEN]
-    assert mixed > sen[2.0]
+    assert relative(spread) > sen[2.0]
+    assert relative(constant(0.0), floor=0.0) == 0  # the degenerate minimum the floor removes
+    with pytest.raises(ValueError, match="relative_floor"):
+        SENLoss(small_policy(), constant(0.0), form="relative", embedding_key=keys.REWARD_PRED, relative_floor=-1.0)
 
 
 def test_sen_relative_eps_must_be_positive():

@@ -41,9 +41,10 @@ model:
   reward_hidden: 256  # the reward decoder's LSTM (the authors': 256)
 
 sen:
-  form: relative     # relative ((var + eps) / (mean^2 + eps): a probe nobody responds to is not neutral) | variance | norm
+  form: relative     # relative ((var + floor) / (mean^2 + eps): a probe nobody responds to is not neutral) | variance | norm
   target: reward     # reward (SEN on the predicted reward, as the authors' code did) | embedding
   relative_eps: 1.0e-2  # form=relative: eps in squared reward units
+  relative_floor: 0.0   # form=relative: floor, ditto (> 0: a step nobody responds to is not neutral either; per env)
 
 replay:
   capacity: 1000000

@@ -1,11 +1,18 @@
+# @package _global_
 # The built-in synthetic users (components/users/synthetic.py): no files needed.
-name: synthetic
-kind: users
-simulator: synthetic   # components/registry.py USERS, or {_target_: my.UsersEnv}
-weights_dir: null
-obs_noise: 0.0
-horizon: 10
-search: false          # InterSAD-R (search) off: an open-loop probe cannot read a user's profile
-explore_std: 0.5       # training-probe exploration (InterSAD-R learns what makes users respond)
-anomaly_name: fake_click_ratio
-anomaly_strengths: [0.005, 0.01, 0.015]
+env:
+  name: synthetic
+  kind: users
+  simulator: synthetic   # components/registry.py USERS, or {_target_: my.UsersEnv}
+  weights_dir: null
+  obs_noise: 0.0
+  horizon: 10
+  search: false          # InterSAD-R (search) off: an open-loop probe cannot read a user's profile
+  explore_std: 0.5       # training-probe exploration (InterSAD-R learns what makes users respond)
+  anomaly_name: fake_click_ratio
+  anomaly_strengths: [0.005, 0.01, 0.015]
+sen:
+  relative_floor: 1.0e-2  # = relative_eps: a page nobody clicks scores 1 (README, InterSAD-R)
+train:                    # and a closer reward model than VirtualTaobao's, trained longer
+  lr_model: 1.0e-3
+  iterations: 2000
