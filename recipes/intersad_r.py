@@ -97,7 +97,9 @@ def main(cfg: DictConfig) -> None:
 
     # InterSAD-R and its ablation: the encoder reads (s, a), the decoder predicts the reward sequence.
     methods = []
-    runs = [(s, v) for s in run.training_seeds() for v in variants("InterSAD-R", cfg.baselines.ablations)]
+    # lazily: training_seeds() seeds torch as it reaches each seed, so a seed's models are built right
+    # after (a list would seed every seed first, and build each from the last seed's stream)
+    runs = ((s, v) for s in run.training_seeds() for v in variants("InterSAD-R", cfg.baselines.ablations))
     for seed, variant in runs:
         pi = build("policy", cfg.policy, obs_dim=obs_dim, action_dim=action_dim)
         sizes = dict(obs_dim=obs_dim, action_dim=action_dim, embed_dim=cfg.model.embed_dim, horizon=T)

@@ -94,6 +94,20 @@ def test_intersad_r_smoke(tmp_path):
 
 
 @pytest.mark.slow
+def test_an_intersad_r_seed_trains_as_it_would_alone(tmp_path):
+    """Seed 1 of a two-seed run is seed 1 run alone: its models are built from its own seed, not from
+    the stream another seed left (each seed's InterSAD-R and w/o SEN, the same test fleets)."""
+    per_seed = {}
+    for name, seeds in (("two", "[0,1]"), ("alone", "[1]")):
+        run_recipe("intersad_r.py", "preset=smoke", f"run_dir={tmp_path / name}", f"train.seeds={seeds}",
+                   "baselines.random=false", "baselines.rra=false")
+        results = json.loads((tmp_path / name / "results.json").read_text())
+        per_seed[name] = [{m: [p for p in r["methods"][m]["per_seed"] if p["seed"] == 1]
+                           for m in ("InterSAD-R", "InterSAD-R w/o SEN")} for r in results["runs"]]
+    assert per_seed["two"] == per_seed["alone"]
+
+
+@pytest.mark.slow
 def test_intersad_r_on_robots_adds_the_searched_probe(tmp_path):
     run_recipe("intersad_r.py", "env=cheetah_reward", "preset=smoke", f"run_dir={tmp_path}", "baselines.ablations=[]",
                "baselines.rra=false", "train.seeds=2", "train.select_every=5")
