@@ -70,9 +70,9 @@ class SENLoss(LossModule):
       minimum where no system responds at all (every user gets 0 clicks: zero spread, but a
       faked click fewer leaves no trace). At ``relative_floor=0`` the relative form keeps it at
       steps nobody responds to (0 / eps = 0); ``relative_floor=eps`` scores such a step 1, as
-      much as a response whose spread equals its mean. (Measured: on the synthetic users the
-      floor kept the first pages from going to 0 clicks; on VirtualTaobao it made three seeds of
-      four settle on a worse probe, so it is a setting of the env.)
+      much as a response whose spread equals its mean. (On the synthetic users the floor kept
+      the first pages from going to 0 clicks; VirtualTaobao and the robots keep 0, the form their
+      README figures were measured with.)
 
     Output: ``keys.LOSS_SEN`` (differentiable scalar) and ``"embedding_spread"`` =
     ``mean_i ||u_i - u_c||_2^2`` (detached, the same quantity whatever the form, for logging).

@@ -97,37 +97,35 @@ def main(cfg: DictConfig) -> None:
 
     # InterSAD-R and its ablation: the encoder reads (s, a), the decoder predicts the reward sequence.
     methods = []
-    # lazily: training_seeds() seeds torch as it reaches each seed, so a seed's models are built right
-    # after (a list would seed every seed first, and build each from the last seed's stream)
-    runs = ((s, v) for s in run.training_seeds() for v in variants("InterSAD-R", cfg.baselines.ablations))
-    for seed, variant in runs:
-        pi = build("policy", cfg.policy, obs_dim=obs_dim, action_dim=action_dim)
-        sizes = dict(obs_dim=obs_dim, action_dim=action_dim, embed_dim=cfg.model.embed_dim, horizon=T)
-        enc = build("encoder", cfg.model.encoder, hidden=cfg.model.hidden, **sizes)
-        dec = build("decoder", cfg.model.decoder, target="reward", hidden=cfg.model.reward_hidden, **sizes)
-        if cfg.sen.target == "embedding":
-            sen = SENLoss(pi, enc, form=cfg.sen.form, relative_eps=cfg.sen.relative_eps,
-                          relative_floor=cfg.sen.relative_floor)
-        else:  # reward
-            sen = SENLoss(pi, TensorDictSequential(enc, dec), form=cfg.sen.form, embedding_key=keys.REWARD_PRED,
-                          relative_eps=cfg.sen.relative_eps, relative_floor=cfg.sen.relative_floor)
-        collect = pi  # what probes the training fleet: pi, plus Gaussian exploration noise if asked
-        if cfg.train.explore_std > 0:  # off at test: evaluation probes deterministically
-            collect = TensorDictSequential(pi, AdditiveGaussianModule(
-                probe_spec.action_spec[0], sigma_init=1.0, sigma_end=1.0, std=cfg.train.explore_std, safe=True))
-        run.train(
-            variant,
-            seed=seed,
-            env=train_fleet(seed),
-            policy=collect,
-            model_loss=RewardPredictionLoss(enc, dec),
-            sen_loss=sen,
-            buffer=make_trajectory_buffer(cfg.replay.capacity, scratch_dir=run.replay_storage(variant, seed),
-                                          batch_size=cfg.train.batch_size),
-            # label-free policy selection (train.select_every): the policy whose reward stands out most
-            select=(lambda p, snr=signal_to_noise(seed): -snr(p)) if cfg.train.select_every else None,
-        )
-        methods.append(Method(variant.name, pi, build("detector", cfg.test.detector), cfg.test.feature, seed=seed))
+    for seed in run.training_seeds():  # torch seeded by each seed in turn, before its models are built
+        for variant in variants("InterSAD-R", cfg.baselines.ablations):
+            pi = build("policy", cfg.policy, obs_dim=obs_dim, action_dim=action_dim)
+            sizes = dict(obs_dim=obs_dim, action_dim=action_dim, embed_dim=cfg.model.embed_dim, horizon=T)
+            enc = build("encoder", cfg.model.encoder, hidden=cfg.model.hidden, **sizes)
+            dec = build("decoder", cfg.model.decoder, target="reward", hidden=cfg.model.reward_hidden, **sizes)
+            if cfg.sen.target == "embedding":
+                sen = SENLoss(pi, enc, form=cfg.sen.form, relative_eps=cfg.sen.relative_eps,
+                              relative_floor=cfg.sen.relative_floor)
+            else:  # reward
+                sen = SENLoss(pi, TensorDictSequential(enc, dec), form=cfg.sen.form, embedding_key=keys.REWARD_PRED,
+                              relative_eps=cfg.sen.relative_eps, relative_floor=cfg.sen.relative_floor)
+            collect = pi  # what probes the training fleet: pi, plus Gaussian exploration noise if asked
+            if cfg.train.explore_std > 0:  # off at test: evaluation probes deterministically
+                collect = TensorDictSequential(pi, AdditiveGaussianModule(
+                    probe_spec.action_spec[0], sigma_init=1.0, sigma_end=1.0, std=cfg.train.explore_std, safe=True))
+            run.train(
+                variant,
+                seed=seed,
+                env=train_fleet(seed),
+                policy=collect,
+                model_loss=RewardPredictionLoss(enc, dec),
+                sen_loss=sen,
+                buffer=make_trajectory_buffer(cfg.replay.capacity, scratch_dir=run.replay_storage(variant, seed),
+                                              batch_size=cfg.train.batch_size),
+                # label-free policy selection (train.select_every): the policy whose reward stands out most
+                select=(lambda p, snr=signal_to_noise(seed): -snr(p)) if cfg.train.select_every else None,
+            )
+            methods.append(Method(variant.name, pi, build("detector", cfg.test.detector), cfg.test.feature, seed=seed))
 
     # InterSAD-R (search): the open-loop probe of the best signal-to-noise, found by InterSAD-T's search.
     # For robot fleets; an open-loop probe cannot read a user's profile (see the README).
