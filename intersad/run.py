@@ -12,6 +12,7 @@ import re
 from dataclasses import dataclass
 from pathlib import Path
 
+import numpy as np
 import torch
 from omegaconf import DictConfig, OmegaConf
 
@@ -53,9 +54,11 @@ def slug(name: str) -> str:
 # Config keys that cannot change what a method trains, so a resume may change them: where the run
 # lives and what it prints, which methods run, and the test protocol. (`seed` and `train.seeds`
 # pick training seeds, and each seed's checkpoints live apart; `train.population` only changes float
-# rounding, and a seed started alone resumes alone.) Any other difference is refused.
+# rounding, and a seed started alone resumes alone; a candidate trains the same whatever
+# `train.candidates` is, and the choice among them is made again on every run.) Any other difference
+# is refused.
 RESUME_FREE = ("seed", "train.seeds", "train.population", "run_dir", "progress", "torch_threads", "logger",
-               "train.snapshot_every",
+               "train.candidates", "train.snapshot_every",
                "replay.scratch_dir", "train.checkpoint_every", "train.log_every", "baselines.ddpg_checkpoint_every",
                "test.num_systems", "test.anomaly_ratio", "test.repeats", "test.seed", "test.defects", "test.detector",
                "baselines.random", "baselines.paper_loop", "baselines.ddpg", "baselines.ablations", "baselines.rra",
@@ -63,6 +66,11 @@ RESUME_FREE = ("seed", "train.seeds", "train.population", "run_dir", "progress",
                "baselines.ddpg_detector",
                # the search's final pick is recomputed from its checkpointed candidates on every run
                "search.finalists", "proxy.validation")
+
+
+def _member_part(seed: int | None, candidate: int = 0) -> str:
+    """A trained model's directory under its method: ``seed<S>``, then ``_candidate<C>`` past candidate 0."""
+    return "_".join(([] if seed is None else [f"seed{seed}"]) + ([f"candidate{candidate}"] if candidate else []))
 
 
 def _flatten(d: dict, prefix: str = ""):
@@ -87,6 +95,15 @@ def training_seeds(seeds, base: int = 0) -> list[int]:
     if problem:
         raise ConfigError(f"train.seeds={seeds}: {problem}")
     return list(range(base, base + seeds)) if isinstance(seeds, int) else list(seeds)
+
+
+def candidate_seed(seed: int, candidate: int) -> int:
+    """The torch seed of a training seed's candidate ``candidate`` (``train.candidates``): the seed
+    itself for candidate 0, so a run of one candidate is the plain run; else a draw of
+    ``numpy.random.SeedSequence([seed, candidate])``, apart from any other seed's candidates."""
+    if candidate == 0:
+        return seed
+    return int(np.random.SeedSequence([seed, candidate]).generate_state(1)[0])
 
 
 class Run:
@@ -133,22 +150,22 @@ class Run:
                 raise ConfigError(f"run_dir={self.dir}: {method} was trained with other settings ("
                                   f"{'; '.join(changes)}); resume with those values or use a new run_dir")
 
-    def checkpointer(self, name: str, seed: int | None = None) -> Checkpointer:
-        """The checkpoints of method ``name`` (and training seed): the directory starts with the
-        settings it is trained under (``config.json``), which a later resume must share."""
-        directory = self._seed_dir(self.dir / "checkpoints", name, seed)
+    def checkpointer(self, name: str, seed: int | None = None, candidate: int = 0) -> Checkpointer:
+        """The checkpoints of method ``name`` (and training seed, and candidate): the directory starts
+        with the settings it is trained under (``config.json``), which a later resume must share."""
+        directory = self._seed_dir(self.dir / "checkpoints", name, seed, candidate)
         if not (directory / "config.json").exists():
             report.write_json(directory / "config.json", self.config)
         return Checkpointer(directory, body=self.kind, config=self.config)
 
     @staticmethod
-    def _seed_dir(base: Path, name: str, seed: int | None) -> Path:
-        return base / slug(name) / ("" if seed is None else f"seed{seed}")
+    def _seed_dir(base: Path, name: str, seed: int | None, candidate: int = 0) -> Path:
+        return base / slug(name) / _member_part(seed, candidate)
 
-    def replay_storage(self, variant: Variant, seed: int | None = None) -> Path:
+    def replay_storage(self, variant: Variant, seed: int | None = None, candidate: int = 0) -> Path:
         """On-disk storage of a variant's replay buffer: under ``replay.scratch_dir`` if given, else the run."""
         base = Path(self.cfg.replay.scratch_dir) if self.cfg.replay.scratch_dir else self.dir / "replay"
-        return self._seed_dir(base, variant.name, seed) / "storage"
+        return self._seed_dir(base, variant.name, seed, candidate) / "storage"
 
     def _schedule(self) -> TrainSchedule:
         t = self.cfg.train
@@ -159,22 +176,23 @@ class Run:
         )
 
     def _member(self, variant: Variant, seed: int | None, *, env, policy, model_loss, sen_loss, buffer,
-                on_first_batch=None, select=None) -> Member:
+                on_first_batch=None, select=None, candidate: int = 0) -> Member:
         return Member(env=env, policy=policy, model_loss=model_loss, sen_loss=sen_loss if variant.sen else None,
-                      buffer=buffer if variant.erm else None, checkpointer=self.checkpointer(variant.name, seed),
-                      name=metric_path(variant.name, None if seed is None else f"seed{seed}"),
+                      buffer=buffer if variant.erm else None,
+                      checkpointer=self.checkpointer(variant.name, seed, candidate),
+                      name=metric_path(variant.name, _member_part(seed, candidate)),
                       on_first_batch=on_first_batch, select=select)
 
     def train(self, variant: Variant, *, env, policy, model_loss, sen_loss, buffer, seed: int | None = None,
-              on_first_batch=None, select=None) -> dict:
+              candidate: int = 0, on_first_batch=None, select=None) -> dict:
         """Train one variant, resuming from its checkpoint in this run directory if there is one.
 
         ``on_first_batch(batch)`` runs once on a fresh run's first collected batch (e.g. fitting
         the encoder's observation normaliser); ``select(policy)`` is ``training.train``'s
-        label-free policy selection, every ``train.select_every`` iterations. ``seed`` keeps each
-        training seed's checkpoint apart."""
+        label-free policy selection, every ``train.select_every`` iterations. ``seed`` (and
+        ``candidate``, for a seed trained several times) keeps each model's checkpoint apart."""
         m = self._member(variant, seed, env=env, policy=policy, model_loss=model_loss, sen_loss=sen_loss,
-                         buffer=buffer, on_first_batch=on_first_batch, select=select)
+                         buffer=buffer, on_first_batch=on_first_batch, select=select, candidate=candidate)
         return train_population([m], schedule=self._schedule(), logger=self.logger, progress=self.progress)[0]
 
     def train_population(self, variant: Variant, members: dict[int, dict]) -> None:

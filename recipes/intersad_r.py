@@ -5,15 +5,17 @@
     python recipes/intersad_r.py env=cheetah_reward                # robots with a miscalibrated reward sensor
     python recipes/intersad_r.py preset=smoke run_dir=/tmp/smoke
 
-Reads top to bottom: config, fleets, models, training of InterSAD-R and its ablation, on robot
-fleets the searched probe (InterSAD-R (search)), evaluation of every method for each anomaly
-strength (fake-click ratio a, or a reward sensor's scale or bias), report. It shares every loop
+Reads top to bottom: config, fleets, models, training of InterSAD-R and its ablation (and the
+label-free choice among a seed's ``train.candidates``), on robot fleets the searched probe
+(InterSAD-R (search)), evaluation of every method for each anomaly strength (fake-click ratio a,
+or a reward sensor's scale or bias), report. It shares every loop
 with ``intersad_t.py``; the two differ in their components.
 """
 
 import functools
 
 import hydra
+import torch
 from omegaconf import DictConfig, OmegaConf
 from tensordict.nn import TensorDictSequential
 from torchrl.modules import AdditiveGaussianModule
@@ -41,14 +43,14 @@ from intersad.evaluation import Method, evaluate, random_probing, tables
 from intersad.features import FEATURE_KINDS
 from intersad.losses import SEN_FORMS, RewardPredictionLoss, SENLoss
 from intersad.replay import make_trajectory_buffer
-from intersad.run import Run, variants
+from intersad.run import Run, candidate_seed, variants
 from intersad.sensitivity import SignalToNoise
 
 # What each config key may be; checked before anything is built (intersad/config.py).
 RULES = {
     **recipe_rules(features=FEATURE_KINDS), **registry.part_rules(),
     "env.kind": choice("users", "fleet"), "env.horizon": integer(min=1), "env.obs_noise": number(min=0),
-    "train.explore_std": number(min=0), "anomaly.strengths": numbers(min_len=1),
+    "train.explore_std": number(min=0), "train.candidates": integer(min=1), "anomaly.strengths": numbers(min_len=1),
     "model.reward_hidden": integer(min=1), "sen.form": choice(*SEN_FORMS), "sen.target": choice("reward", "embedding"),
     "sen.relative_eps": number(min=0, open_min=True), "sen.relative_floor": number(min=0),
     "baselines.random": boolean, "baselines.rra": boolean, "baselines.rra_rounds": integer(min=1),
@@ -96,36 +98,54 @@ def main(cfg: DictConfig) -> None:
         return SignalToNoise(normal, feature=cfg.test.feature, seed=seed)
 
     # InterSAD-R and its ablation: the encoder reads (s, a), the decoder predicts the reward sequence.
-    methods = []
-    for seed in run.training_seeds():  # torch seeded by each seed in turn, before its models are built
-        for variant in variants("InterSAD-R", cfg.baselines.ablations):
-            pi = build("policy", cfg.policy, obs_dim=obs_dim, action_dim=action_dim)
-            sizes = dict(obs_dim=obs_dim, action_dim=action_dim, embed_dim=cfg.model.embed_dim, horizon=T)
-            enc = build("encoder", cfg.model.encoder, hidden=cfg.model.hidden, **sizes)
-            dec = build("decoder", cfg.model.decoder, target="reward", hidden=cfg.model.reward_hidden, **sizes)
-            if cfg.sen.target == "embedding":
-                sen = SENLoss(pi, enc, form=cfg.sen.form, relative_eps=cfg.sen.relative_eps,
-                              relative_floor=cfg.sen.relative_floor)
-            else:  # reward
-                sen = SENLoss(pi, TensorDictSequential(enc, dec), form=cfg.sen.form, embedding_key=keys.REWARD_PRED,
-                              relative_eps=cfg.sen.relative_eps, relative_floor=cfg.sen.relative_floor)
-            collect = pi  # what probes the training fleet: pi, plus Gaussian exploration noise if asked
-            if cfg.train.explore_std > 0:  # off at test: evaluation probes deterministically
-                collect = TensorDictSequential(pi, AdditiveGaussianModule(
-                    probe_spec.action_spec[0], sigma_init=1.0, sigma_end=1.0, std=cfg.train.explore_std, safe=True))
-            run.train(
-                variant,
-                seed=seed,
-                env=train_fleet(seed),
-                policy=collect,
-                model_loss=RewardPredictionLoss(enc, dec),
-                sen_loss=sen,
-                buffer=make_trajectory_buffer(cfg.replay.capacity, scratch_dir=run.replay_storage(variant, seed),
-                                              batch_size=cfg.train.batch_size),
-                # label-free policy selection (train.select_every): the policy whose reward stands out most
-                select=(lambda p, snr=signal_to_noise(seed): -snr(p)) if cfg.train.select_every else None,
-            )
-            methods.append(Method(variant.name, pi, build("detector", cfg.test.detector), cfg.test.feature, seed=seed))
+    # Each is trained train.candidates times per seed (candidate c from torch seed candidate_seed(seed, c);
+    # candidate 0: the seed itself), and the candidate whose reward stands out most is kept, label-free.
+    methods, kept = [], []
+    for seed in run.seeds:
+        trained = {}
+        for candidate in range(cfg.train.candidates):
+            torch.manual_seed(candidate_seed(seed, candidate))  # the models below: as a run of that seed alone
+            for variant in variants("InterSAD-R", cfg.baselines.ablations):
+                pi = build("policy", cfg.policy, obs_dim=obs_dim, action_dim=action_dim)
+                sizes = dict(obs_dim=obs_dim, action_dim=action_dim, embed_dim=cfg.model.embed_dim, horizon=T)
+                enc = build("encoder", cfg.model.encoder, hidden=cfg.model.hidden, **sizes)
+                dec = build("decoder", cfg.model.decoder, target="reward", hidden=cfg.model.reward_hidden, **sizes)
+                if cfg.sen.target == "embedding":
+                    sen = SENLoss(pi, enc, form=cfg.sen.form, relative_eps=cfg.sen.relative_eps,
+                                  relative_floor=cfg.sen.relative_floor)
+                else:  # reward
+                    sen = SENLoss(pi, TensorDictSequential(enc, dec), form=cfg.sen.form,
+                                  embedding_key=keys.REWARD_PRED, relative_eps=cfg.sen.relative_eps,
+                                  relative_floor=cfg.sen.relative_floor)
+                collect = pi  # what probes the training fleet: pi, plus Gaussian exploration noise if asked
+                if cfg.train.explore_std > 0:  # off at test: evaluation probes deterministically
+                    collect = TensorDictSequential(pi, AdditiveGaussianModule(
+                        probe_spec.action_spec[0], sigma_init=1.0, sigma_end=1.0, std=cfg.train.explore_std,
+                        safe=True))
+                run.train(
+                    variant,
+                    seed=seed,
+                    candidate=candidate,
+                    env=train_fleet(seed),
+                    policy=collect,
+                    model_loss=RewardPredictionLoss(enc, dec),
+                    sen_loss=sen,
+                    buffer=make_trajectory_buffer(cfg.replay.capacity, batch_size=cfg.train.batch_size,
+                                                  scratch_dir=run.replay_storage(variant, seed, candidate)),
+                    # label-free policy selection (train.select_every): the policy whose reward stands out most
+                    select=(lambda p, snr=signal_to_noise(seed): -snr(p)) if cfg.train.select_every else None,
+                )
+                trained.setdefault(variant.name, []).append(pi)
+        for name, candidates in trained.items():
+            pi = candidates[0]
+            if len(candidates) > 1:
+                scores = [signal_to_noise(seed)(c) for c in candidates]
+                best = max(range(len(scores)), key=scores.__getitem__)
+                pi = candidates[best]
+                kept.append({"method": name, "seed": seed, "signal_to_noise": scores, "kept": best})
+                print(f"{name}, seed {seed}: candidates' signal-to-noise {[f'{x:.4g}' for x in scores]}; "
+                      f"kept candidate {best}")
+            methods.append(Method(name, pi, build("detector", cfg.test.detector), cfg.test.feature, seed=seed))
 
     # InterSAD-R (search): the open-loop probe of the best signal-to-noise, found by InterSAD-T's search.
     # For robot fleets; an open-loop probe cannot read a user's profile (see the README).
@@ -152,7 +172,7 @@ def main(cfg: DictConfig) -> None:
                            repeats=cfg.test.repeats, seed=cfg.test.seed, progress=run.progress)
         sections.append(({cfg.anomaly.name: strength}, results))
         runs.append({cfg.anomaly.name: strength, **tables(results, methods)})
-    run.report(sections, {"runs": runs}, embed=["InterSAD-R"],
+    run.report(sections, {"runs": runs, **({"candidates": kept} if kept else {})}, embed=["InterSAD-R"],
                title=f"InterSAD-R on {env_cfg.name}: ROC-AUC / AP over {cfg.test.repeats} test fleets")
 
 

@@ -108,6 +108,32 @@ def test_an_intersad_r_seed_trains_as_it_would_alone(tmp_path):
 
 
 @pytest.mark.slow
+def test_intersad_r_keeps_the_candidate_whose_reward_stands_out(tmp_path):
+    """train.candidates=2: candidate 0 is the plain run's model, candidate 1 one of its own, and the
+    one of higher signal-to-noise is evaluated; a rerun with one candidate loads, not retrains."""
+    common = ("preset=smoke", "baselines.random=false", "baselines.rra=false", "baselines.ablations=[]")
+    run_recipe("intersad_r.py", *common, f"run_dir={tmp_path / 'two'}", "train.candidates=2")
+    run_recipe("intersad_r.py", *common, f"run_dir={tmp_path / 'plain'}")
+
+    def policy(run, member):
+        state = torch.load(tmp_path / run / "checkpoints" / "intersad_r" / member / "checkpoint.pt",
+                           weights_only=False)
+        return dict(state["modules"]["policy"].state_dict())
+
+    first, second, plain = policy("two", "seed0"), policy("two", "seed0_candidate1"), policy("plain", "seed0")
+    assert all(torch.equal(first[k], plain[k]) for k in plain)
+    assert not all(torch.equal(first[k], second[k]) for k in plain)
+    [kept] = json.loads((tmp_path / "two" / "results.json").read_text())["candidates"]
+    assert kept["method"] == "InterSAD-R" and kept["seed"] == 0 and len(kept["signal_to_noise"]) == 2
+    assert kept["signal_to_noise"][kept["kept"]] == max(kept["signal_to_noise"])
+
+    stamp = (tmp_path / "two" / "checkpoints" / "intersad_r" / "seed0_candidate1" / "checkpoint.pt").stat().st_mtime
+    run_recipe("intersad_r.py", *common, f"run_dir={tmp_path / 'two'}", "train.candidates=1")
+    assert "candidates" not in json.loads((tmp_path / "two" / "results.json").read_text())
+    assert (tmp_path / "two" / "checkpoints" / "intersad_r" / "seed0" / "checkpoint.pt").stat().st_mtime < stamp
+
+
+@pytest.mark.slow
 def test_intersad_r_on_robots_adds_the_searched_probe(tmp_path):
     run_recipe("intersad_r.py", "env=cheetah_reward", "preset=smoke", f"run_dir={tmp_path}", "baselines.ablations=[]",
                "baselines.rra=false", "train.seeds=2", "train.select_every=5")

@@ -16,6 +16,7 @@ anomaly:             # swept: one results table per value
 
 train:
   seeds: 1            # training seeds: a count (seed, seed+1, ...) or a list; tables pool them
+  candidates: 1       # models trained per seed and variant; the one whose reward stands out most is kept (label-free)
   num_systems: 1000  # training fleet, normal systems only
   batch_size: 32
   iterations: 1000
