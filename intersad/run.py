@@ -132,14 +132,9 @@ class Run:
             config=self.config,
         )
         self.progress = bool(cfg.progress)
+        # train.seeds: a recipe seeds torch with each where it builds that seed's models, so they are
+        # what a run of that seed alone builds
         self.seeds = training_seeds(cfg.train.seeds, base=cfg.seed)
-
-    def training_seeds(self):
-        """Each training seed in turn, with torch seeded by it, so models built in the loop body
-        are exactly what a run of that seed alone builds."""
-        for seed in self.seeds:
-            torch.manual_seed(seed)
-            yield seed
 
     def _check_resume(self) -> None:
         """Refuse to resume methods trained under other settings (``RESUME_FREE`` aside), listing each."""

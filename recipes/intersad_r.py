@@ -150,7 +150,7 @@ def main(cfg: DictConfig) -> None:
     # InterSAD-R (search): the open-loop probe of the best signal-to-noise, found by InterSAD-T's search.
     # For robot fleets; an open-loop probe cannot read a user's profile (see the README).
     if cfg.baselines.search:
-        for seed in run.training_seeds():
+        for seed in run.seeds:  # the search draws from a generator of its own, seeded by the seed
             found = run.search("InterSAD-R (search)", seed=seed, horizon=T, action_dim=action_dim,
                                objective=signal_to_noise(seed))
             methods.append(Method("InterSAD-R (search)", found.probe, build("detector", cfg.test.detector),

@@ -117,7 +117,8 @@ def main(cfg: DictConfig) -> None:
 
     # Every trained method once per training seed; each seed's results are its own, the table pools them.
     methods = []
-    for seed in run.training_seeds():
+    for seed in run.seeds:
+        torch.manual_seed(seed)  # what is built below draws from this seed's stream, as in a run of it alone
         # InterSAD-T: the open-loop probe, and the detector reading it, that best reveal perturbed
         # bodies (label-free); RS-selected: the best of the search's initial random sequences (both
         # picked among finalists re-scored on fresh proxies, proxy.validation).
