@@ -16,3 +16,4 @@ sen:
 train:                    # and a closer reward model than VirtualTaobao's, trained longer
   lr_model: 1.0e-3
   iterations: 2000
+  batch_size: 128         # SEN's spread over 128 users a step, not 32: they respond more alike (README)
