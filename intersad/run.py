@@ -8,6 +8,8 @@ user's recipe can swap any of them. One ``Run`` per process.
 from __future__ import annotations
 
 import json
+import logging
+import os
 import re
 from dataclasses import dataclass
 from pathlib import Path
@@ -127,6 +129,10 @@ class Run:
         # InterSAD's networks are small: one intra-op thread is fastest, and on a busy machine a
         # second thread that spins waiting for a core makes every LSTM call ~5x slower.
         torch.set_num_threads(cfg.torch_threads)
+        # torchrl logs an INFO line for every replay buffer it fills (one per trained model); a run says
+        # what it trains itself. RL_LOGGING_LEVEL, torchrl's own setting, still wins when given.
+        if "RL_LOGGING_LEVEL" not in os.environ:
+            logging.getLogger("torchrl").setLevel(logging.WARNING)
         self.logger = make_logger(
             cfg.logger.backend, self.dir, exp_name, project=cfg.logger.project, mode=cfg.logger.mode,
             config=self.config,
