@@ -98,6 +98,24 @@ def main(cfg: DictConfig) -> None:
         return SignalToNoise(normal, feature=cfg.test.feature, seed=seed)
 
     # InterSAD-R and its ablation: the encoder reads (s, a), the decoder predicts the reward sequence.
+    sizes = dict(obs_dim=obs_dim, action_dim=action_dim, embed_dim=cfg.model.embed_dim, horizon=T)
+
+    def models():  # policy, encoder, decoder, SEN loss, and what probes the training fleet
+        pi = build("policy", cfg.policy, obs_dim=obs_dim, action_dim=action_dim)
+        enc = build("encoder", cfg.model.encoder, hidden=cfg.model.hidden, **sizes)
+        dec = build("decoder", cfg.model.decoder, target="reward", hidden=cfg.model.reward_hidden, **sizes)
+        if cfg.sen.target == "embedding":
+            sen = SENLoss(pi, enc, form=cfg.sen.form, relative_eps=cfg.sen.relative_eps,
+                          relative_floor=cfg.sen.relative_floor)
+        else:  # reward
+            sen = SENLoss(pi, TensorDictSequential(enc, dec), form=cfg.sen.form, embedding_key=keys.REWARD_PRED,
+                          relative_eps=cfg.sen.relative_eps, relative_floor=cfg.sen.relative_floor)
+        collect = pi  # pi, plus Gaussian exploration noise if asked (off at test: evaluation probes deterministically)
+        if cfg.train.explore_std > 0:
+            collect = TensorDictSequential(pi, AdditiveGaussianModule(
+                probe_spec.action_spec[0], sigma_init=1.0, sigma_end=1.0, std=cfg.train.explore_std, safe=True))
+        return pi, enc, dec, sen, collect
+
     # Each is trained train.candidates times per seed (candidate c from torch seed candidate_seed(seed, c);
     # candidate 0: the seed itself), and the candidate whose reward stands out most is kept, label-free.
     methods, kept = [], []
@@ -106,22 +124,7 @@ def main(cfg: DictConfig) -> None:
         for candidate in range(cfg.train.candidates):
             torch.manual_seed(candidate_seed(seed, candidate))  # the models below: as a run of that seed alone
             for variant in variants("InterSAD-R", cfg.baselines.ablations):
-                pi = build("policy", cfg.policy, obs_dim=obs_dim, action_dim=action_dim)
-                sizes = dict(obs_dim=obs_dim, action_dim=action_dim, embed_dim=cfg.model.embed_dim, horizon=T)
-                enc = build("encoder", cfg.model.encoder, hidden=cfg.model.hidden, **sizes)
-                dec = build("decoder", cfg.model.decoder, target="reward", hidden=cfg.model.reward_hidden, **sizes)
-                if cfg.sen.target == "embedding":
-                    sen = SENLoss(pi, enc, form=cfg.sen.form, relative_eps=cfg.sen.relative_eps,
-                                  relative_floor=cfg.sen.relative_floor)
-                else:  # reward
-                    sen = SENLoss(pi, TensorDictSequential(enc, dec), form=cfg.sen.form,
-                                  embedding_key=keys.REWARD_PRED, relative_eps=cfg.sen.relative_eps,
-                                  relative_floor=cfg.sen.relative_floor)
-                collect = pi  # what probes the training fleet: pi, plus Gaussian exploration noise if asked
-                if cfg.train.explore_std > 0:  # off at test: evaluation probes deterministically
-                    collect = TensorDictSequential(pi, AdditiveGaussianModule(
-                        probe_spec.action_spec[0], sigma_init=1.0, sigma_end=1.0, std=cfg.train.explore_std,
-                        safe=True))
+                pi, enc, dec, sen, collect = models()
                 run.train(
                     variant,
                     seed=seed,
