@@ -1,6 +1,7 @@
 """Population training: K seeds in one loop train as each would alone, and resume exactly."""
 
 import os
+import sys
 
 import pytest
 import torch
@@ -323,3 +324,19 @@ def test_a_run_resumes_a_seed_started_alone_alone_and_trains_the_rest_as_a_popul
     for a, b in zip(_weights(resumed), _weights(alone)):
         assert torch.equal(a, b)  # resumed alone from its own checkpoint: bit for bit an uninterrupted run
     assert not list((tmp_path / "checkpoints").glob("**/population_*/checkpoint.pt"))
+
+
+
+def test_a_module_call_does_not_search_sys_path(monkeypatch):
+    # tensordict asks importlib for pandas on every TensorDictModule output; intersad records it absent
+    import importlib.machinery
+    searched = []
+    find_spec = importlib.machinery.PathFinder.find_spec.__func__
+    monkeypatch.setattr(importlib.machinery.PathFinder, "find_spec",
+                        classmethod(lambda cls, name, *a, **kw: searched.append(name) or find_spec(cls, name, *a, **kw)))
+    policy = make_policy(3, 2, hidden=(4,))
+    policy(TensorDict({keys.OBS: torch.zeros(5, 3)}, [5]))
+    assert searched == []
+    if sys.modules.get("pandas", "installed") is None:  # absent: importing it still fails as it should
+        with pytest.raises(ModuleNotFoundError):
+            import pandas  # noqa: F401
