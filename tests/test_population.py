@@ -1,7 +1,6 @@
 """Population training: K seeds in one loop train as each would alone, and resume exactly."""
 
 import os
-import sys
 
 import pytest
 import torch
@@ -327,16 +326,16 @@ def test_a_run_resumes_a_seed_started_alone_alone_and_trains_the_rest_as_a_popul
 
 
 
+
 def test_a_module_call_does_not_search_sys_path(monkeypatch):
-    # tensordict asks importlib for pandas on every TensorDictModule output; intersad records it absent
+    # tensordict asks importlib for pandas on every TensorDictModule output: installed (a dependency),
+    # it is found in sys.modules after the first; absent, every call would search sys.path
     import importlib.machinery
+    policy, td = make_policy(3, 2, hidden=(4,)), TensorDict({keys.OBS: torch.zeros(5, 3)}, [5])
+    policy(td.clone())
     searched = []
     find_spec = importlib.machinery.PathFinder.find_spec.__func__
     monkeypatch.setattr(importlib.machinery.PathFinder, "find_spec",
-                        classmethod(lambda cls, name, *a, **kw: searched.append(name) or find_spec(cls, name, *a, **kw)))
-    policy = make_policy(3, 2, hidden=(4,))
-    policy(TensorDict({keys.OBS: torch.zeros(5, 3)}, [5]))
+                        classmethod(lambda cls, name, *a, **k: searched.append(name) or find_spec(cls, name, *a, **k)))
+    policy(td.clone())
     assert searched == []
-    if sys.modules.get("pandas", "installed") is None:  # absent: importing it still fails as it should
-        with pytest.raises(ModuleNotFoundError):
-            import pandas  # noqa: F401
