@@ -23,7 +23,6 @@ through the actions is untouched. Nothing here reads the ``keys.SYSTEM`` sub-tre
 from __future__ import annotations
 
 import torch
-import torch.nn.functional as F
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModule
 from torch import nn
@@ -31,6 +30,7 @@ from torch._C._functorch import is_batchedtensor
 from torchrl.modules import MLP
 
 from intersad import keys
+from intersad.population import member_linear, member_rows
 
 #: Per-body (LSTM hidden H, per-step embedding d) of the paper; hopper is sized like walker.
 BODY_SIZES = {
@@ -45,7 +45,8 @@ REWARD_HIDDEN = 256  # InterSAD-R's LSTM width
 
 
 def _apply_on_sequences(fn, x: torch.Tensor) -> torch.Tensor:
-    """Run ``fn`` on ``x [..., T, F]`` as one batch of sequences ``[N, T, F]``."""
+    """Run ``fn`` on ``x [..., T, F]`` as one batch of sequences ``[N, T, F]`` (a population's
+    members stay member-major: ``intersad.population``)."""
     lead, (T, F) = x.shape[:-2], x.shape[-2:]
     y = fn(x.reshape(-1, T, F))
     return y.reshape(*lead, T, y.shape[-1])
@@ -56,6 +57,7 @@ class _RecurrentSeq(nn.Module):
     """Linear -> 1-layer RNN(H) -> Linear at every step (the paper's encoder and decoder)."""
 
     rnn_class: type[nn.RNNBase]
+    member_batched = True  # intersad.population: runs on a population's stacked weights too
 
     def __init__(self, in_dim: int, out_dim: int, hidden: int, horizon: int | None = None,
                  init_scale: float | None = None):
@@ -73,10 +75,11 @@ class _RecurrentSeq(nn.Module):
         return _apply_on_sequences(lambda s: self.output_layer(self._recur(self.input_layer(s))), x)
 
     def _recur(self, x: torch.Tensor) -> torch.Tensor:
-        if not is_batchedtensor(self.rnn.weight_hh_l0):
+        w = self.rnn.weight_hh_l0
+        if w.dim() == 2 and not is_batchedtensor(w):
             return self.rnn(x)[0]
-        # Under torch.vmap (a population's stacked weights, intersad.population) torch's fused RNN
-        # kernel has no batching rule: the same recurrence, step by step, in as few ops as it takes.
+        # A population's stacked weights (intersad.population), or under torch.vmap, where torch's
+        # fused RNN kernel has no batching rule: the same recurrence, step by step, in as few ops as it takes.
         return torch.stack(list(self._unrolled(x)), 1)
 
 
@@ -85,10 +88,10 @@ class LSTMSeq(_RecurrentSeq):
 
     def _unrolled(self, x):  # nn.LSTM's gates i, f, g, o; from h = c = 0
         rnn, H = self.rnn, self.rnn.hidden_size
-        gates_x = F.linear(x, rnn.weight_ih_l0, rnn.bias_ih_l0 + rnn.bias_hh_l0)
-        w_hh, h, c = rnn.weight_hh_l0.t(), None, None
+        gates_x = member_linear(x, rnn.weight_ih_l0, rnn.bias_ih_l0 + rnn.bias_hh_l0)
+        h, c = None, None
         for t in range(x.shape[1]):
-            gates = gates_x[:, t] if h is None else torch.addmm(gates_x[:, t], h, w_hh)
+            gates = gates_x[:, t] if h is None else gates_x[:, t] + member_linear(h, rnn.weight_hh_l0)
             s, g = torch.sigmoid(gates), torch.tanh(gates[:, 2 * H:3 * H])
             c = s[:, :H] * g if c is None else torch.addcmul(s[:, H:2 * H] * c, s[:, :H], g)
             h = s[:, 3 * H:] * torch.tanh(c)
@@ -100,10 +103,10 @@ class GRUSeq(_RecurrentSeq):
 
     def _unrolled(self, x):  # nn.GRU's gates r, z, n; from h = 0
         rnn, H = self.rnn, self.rnn.hidden_size
-        gates_x = F.linear(x, rnn.weight_ih_l0, rnn.bias_ih_l0)
+        gates_x = member_linear(x, rnn.weight_ih_l0, rnn.bias_ih_l0)
         h = x.new_zeros(x.shape[0], H)
         for t in range(x.shape[1]):
-            gates_h = F.linear(h, rnn.weight_hh_l0, rnn.bias_hh_l0)
+            gates_h = member_linear(h, rnn.weight_hh_l0, rnn.bias_hh_l0)
             rz = torch.sigmoid(gates_x[:, t, :2 * H] + gates_h[:, :2 * H])
             n = torch.tanh(torch.addcmul(gates_x[:, t, 2 * H:], rz[:, :H], gates_h[:, 2 * H:]))
             h = torch.lerp(n, h, rz[:, H:])  # (1 - z) n + z h
@@ -116,6 +119,8 @@ class MLPSeq(nn.Module):
     Hidden layers are ``hidden * horizon`` wide (H units per step, like the recurrent models).
     The horizon is fixed at construction.
     """
+
+    member_batched = True  # intersad.population: its layers are nn.Linear, run on stacked weights too
 
     def __init__(self, in_dim: int, out_dim: int, hidden: int, horizon: int | None = None, depth: int = 2):
         super().__init__()
@@ -179,6 +184,8 @@ def _sizes(body: str | None, hidden: int | None, embed_dim: int | None) -> tuple
 class AffineNormalizer(nn.Module):
     """``x -> (x - loc) / scale`` with fixed buffers; identity until ``fit``."""
 
+    member_batched = True
+
     def __init__(self, dim: int):
         super().__init__()
         self.register_buffer("loc", torch.zeros(dim))
@@ -194,10 +201,15 @@ class AffineNormalizer(nn.Module):
         return self
 
     def forward(self, x: torch.Tensor) -> torch.Tensor:
-        return (x - self.loc) / self.scale
+        if self.loc.dim() == 1:
+            return (x - self.loc) / self.scale
+        rows = member_rows(x, self.loc.shape[0])  # a population's buffers [K, d] (intersad.population)
+        return ((rows - self.loc.unsqueeze(1)) / self.scale.unsqueeze(1)).reshape(x.shape)
 
 
 class _TrajectoryEncoder(nn.Module):
+    member_batched = True
+
     def __init__(self, obs_dim: int, seq: nn.Module):
         super().__init__()
         self.normalizer = AffineNormalizer(obs_dim)
@@ -214,6 +226,8 @@ class Encoder(TensorDictModule):
     batch, or better a random-probing batch, whose states cover more of the state space than
     the near-constant initial policy's).
     """
+
+    member_batched = True
 
     def fit_normalizer(self, tensordict: TensorDictBase) -> Encoder:
         self.module.normalizer.fit(tensordict.get(self.in_keys[0]))

@@ -77,6 +77,9 @@ class SENLoss(LossModule):
     Output: ``keys.LOSS_SEN`` (differentiable scalar) and ``"embedding_spread"`` =
     ``mean_i ||u_i - u_c||_2^2`` (detached, the same quantity whatever the form, for logging).
 
+    A batch with more leading dims (``[K, B, T]``: a population's members, ``intersad.population``)
+    gives one loss per leading index, each over its own B systems.
+
     ``embedder`` is any module reading the action and writing ``embedding_key``: the encoder
     alone, or ``TensorDictSequential(encoder, reward_decoder)`` with
     ``embedding_key=keys.REWARD_PRED`` for SEN on the predicted reward (InterSAD-R as coded by
@@ -89,6 +92,7 @@ class SENLoss(LossModule):
     embedder: TensorDictModule
     embedder_params: TensorDictParams
     target_embedder_params: TensorDictParams
+    member_batched = True  # intersad.population: the systems are dim -2 of the batch, members lead
 
     def __init__(self, policy, embedder, *, form: str = "variance", embedding_key=keys.EMBEDDING,
                  action_key=keys.ACTION, relative_eps: float = 1e-2, relative_floor: float = 0.0):
@@ -118,29 +122,34 @@ class SENLoss(LossModule):
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         _check_present(tensordict, self.in_keys, type(self).__name__)
-        if tensordict.batch_size[0] < 2:
-            raise ValueError(f"SENLoss needs at least 2 systems on dim 0, got batch {tuple(tensordict.batch_size)}")
+        systems = max(tensordict.batch_dims - 2, 0)  # [B, T]; a population's [K, B, T]
+        if tensordict.batch_size[systems] < 2:
+            raise ValueError(f"SENLoss needs at least 2 systems on dim {systems}, got batch "
+                             f"{tuple(tensordict.batch_size)}")
         td = tensordict.select(*self.in_keys).detach()
         with self.policy_params.to_module(self.policy, preserve_module_state=False):
             td = self.policy(td)
         with self.embedder_params.detach().to_module(self.embedder, preserve_module_state=False):
             td = self.embedder(td)
-        embedding = td.get(self.embedding_key)
-        u = embedding.reshape(embedding.shape[0], -1)
-        deviation = u - u.mean(0, keepdim=True)
+        u = td.get(self.embedding_key).flatten(systems + 1)  # [..., B, D]
+        deviation = u - u.mean(systems, keepdim=True)
         if self.form == "norm":
-            loss = torch.linalg.vector_norm(deviation, dim=-1).mean()
+            loss = torch.linalg.vector_norm(deviation, dim=-1).mean(-1)
         elif self.form == "relative":
-            numerator = deviation.pow(2).mean(0) + self.relative_floor
-            loss = (numerator / (u.mean(0).pow(2) + self.relative_eps)).mean()
+            numerator = deviation.pow(2).mean(systems) + self.relative_floor
+            loss = (numerator / (u.mean(systems).pow(2) + self.relative_eps)).mean(-1)
         else:
-            loss = deviation.pow(2).mean()
-        spread = deviation.detach().pow(2).sum(-1).mean()
+            loss = deviation.pow(2).flatten(systems).mean(-1)
+        spread = deviation.detach().pow(2).sum(-1).mean(-1)
         return TensorDict({keys.LOSS_SEN: loss, "embedding_spread": spread}, batch_size=[])
 
 
 class _EncoderDecoderLoss(LossModule):
-    """MSE between a decoder output and a target read from the data; trains encoder and decoder."""
+    """MSE between a decoder output and a target read from the data; trains encoder and decoder.
+
+    On a batch ``[B, T]`` one loss; with more leading dims (a population's ``[K, B, T]``), one per
+    leading index.
+    """
 
     encoder: TensorDictModule
     encoder_params: TensorDictParams
@@ -151,6 +160,7 @@ class _EncoderDecoderLoss(LossModule):
 
     prediction_key = None
     loss_key = None
+    member_batched = True  # intersad.population
 
     def __init__(self, encoder, decoder, target_keys):
         super().__init__()
@@ -171,8 +181,10 @@ class _EncoderDecoderLoss(LossModule):
     def _target(self, td: TensorDictBase) -> torch.Tensor:
         raise NotImplementedError
 
-    def _error(self, prediction: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
-        return F.mse_loss(prediction, target)
+    def _error(self, prediction: torch.Tensor, target: torch.Tensor, lead: int) -> torch.Tensor:
+        if lead == 0:
+            return F.mse_loss(prediction, target)
+        return (prediction - target).pow(2).flatten(lead).mean(-1)
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         _check_present(tensordict, self.in_keys, type(self).__name__)
@@ -187,7 +199,8 @@ class _EncoderDecoderLoss(LossModule):
                 f"{type(self).__name__}: prediction {self.prediction_key!r} has shape {tuple(prediction.shape)}, "
                 f"target has shape {tuple(target.shape)}"
             )
-        return TensorDict({self.loss_key: self._error(prediction, target.detach())}, batch_size=[])
+        lead = max(tensordict.batch_dims - 2, 0)
+        return TensorDict({self.loss_key: self._error(prediction, target.detach(), lead)}, batch_size=[])
 
 
 class ReconstructionLoss(_EncoderDecoderLoss):
@@ -211,12 +224,14 @@ class ReconstructionLoss(_EncoderDecoderLoss):
     def _target(self, td):
         return torch.cat([td.get(keys.OBS), td.get(keys.ACTION)], dim=-1)
 
-    def _error(self, prediction, target):
+    def _error(self, prediction, target, lead):
         if not self.normalized:
-            return F.mse_loss(prediction, target)
-        obs_scale = self.encoder.normalizer.scale
-        scale = torch.cat([obs_scale, obs_scale.new_ones(target.shape[-1] - obs_scale.shape[0])])
-        return F.mse_loss(prediction / scale, target / scale)
+            return super()._error(prediction, target, lead)
+        obs_scale = self.encoder.normalizer.scale  # [obs_dim]; a population's [K, obs_dim]
+        ones = obs_scale.new_ones(*obs_scale.shape[:-1], target.shape[-1] - obs_scale.shape[-1])
+        scale = torch.cat([obs_scale, ones], -1)
+        scale = scale.reshape(*scale.shape[:-1], *(1,) * (target.dim() - scale.dim()), scale.shape[-1])
+        return super()._error(prediction / scale, target / scale, lead)
 
 
 class RewardPredictionLoss(_EncoderDecoderLoss):

@@ -3,10 +3,21 @@
 Member k is one training seed with everything of its own: its fleet (systems, initial states,
 noise), policy, encoder-decoder, optimiser state and replay buffer. What the members share is the
 work: ``PopulationFleet`` advances the K x B probed systems of all members in one
-``mujoco.batch.Batch`` call, and ``StackedModules`` evaluates the K networks as one ``torch.vmap``
-call over their parameters stacked on a leading dim. Each member computes what it computes when
-trained alone, up to float rounding (``tests/test_population.py`` compares K = 3 against three
-separate runs).
+``mujoco.batch.Batch`` call, and ``StackedModules`` evaluates the K networks as one call over their
+parameters stacked on a leading member dim. Each member computes what it computes when trained
+alone, up to float rounding (``tests/test_population.py`` compares K = 3 against three separate
+runs).
+
+How the K networks run as one call. A module that is *member-batched* runs on the stacked
+parameters directly: its input's leading dims hold the K members' rows, member-major (a ``[K, B, T]``
+batch, or those rows flattened), and each layer with parameters applies member k's to member k's
+rows: ``member_linear`` is one ``torch.baddbmm`` for the K products. Every other module runs under
+``torch.vmap`` over the stacked parameters, which is as exact but, for networks this small, costs
+about what K separate calls cost (each op pays vmap's own overhead). A module is member-batched
+when every module it reaches is: ``nn.Linear`` and torchrl's ``TanhModule`` (swapped for the
+versions below in the population's copy), containers and activations that only route or map
+elementwise (``_AS_THEY_ARE``), and classes that declare ``member_batched = True`` (the encoders
+and losses in this project), a promise that their forward handles the member dim.
 """
 
 from __future__ import annotations
@@ -14,13 +25,97 @@ from __future__ import annotations
 import copy
 
 import torch
-from tensordict import TensorDict, TensorDictBase
-from tensordict.nn import TensorDictModuleBase
+import torch.nn.functional as F
+from tensordict import TensorDict, TensorDictBase, TensorDictParams
+from tensordict.nn import TensorDictModule, TensorDictModuleBase, TensorDictSequential
 from torch import nn
 from torchrl.envs import EnvBase
+from torchrl.modules import MLP, TanhModule
 
 from intersad import keys
 from intersad.fleet import FleetEnv, _FastBackend, step_backend
+from intersad.systems import step_fields
+
+
+def member_rows(x: torch.Tensor, k: int) -> torch.Tensor:
+    """``x [..., d]`` as ``[K, rows, d]``: each member's rows (the leading dims member-major)."""
+    return x.reshape(k, -1, x.shape[-1])
+
+
+def member_linear(x: torch.Tensor, weight: torch.Tensor, bias: torch.Tensor | None = None) -> torch.Tensor:
+    """``F.linear``; with K members' weights stacked (``weight [K, out, in]``), member k's product on
+    its rows of ``x`` (``member_rows``), as one batched matrix product."""
+    if weight.dim() == 2:
+        return F.linear(x, weight, bias)
+    rows = member_rows(x, weight.shape[0])
+    out = torch.bmm(rows, weight.mT) if bias is None else torch.baddbmm(bias.unsqueeze(1), rows, weight.mT)
+    return out.reshape(*x.shape[:-1], weight.shape[1])
+
+
+class _MemberLinear(nn.Linear):
+    """``nn.Linear`` that also runs on stacked weights (``member_linear``)."""
+
+    def forward(self, x: torch.Tensor) -> torch.Tensor:
+        return member_linear(x, self.weight, self.bias)
+
+
+class _MemberTanh(TanhModule):
+    """torchrl's ``TanhModule`` that also runs on stacked bounds ``[K, d]``."""
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        for in_key, out_key in zip(self.in_keys, self.out_keys):
+            name = out_key if isinstance(out_key, str) else "_".join(out_key)
+            low, high = getattr(self, f"{name}_low"), getattr(self, f"{name}_high")
+            feature = tensordict.get(in_key).tanh()
+            if self.clamp:
+                eps = torch.finfo(feature.dtype).resolution
+                feature = feature.clamp(-1 + eps, 1 - eps)
+            if low.dim() > 1:  # [K, d]: each member's bounds on its rows
+                rows = member_rows(feature, low.shape[0])
+                feature = (low.unsqueeze(1) + (high - low).unsqueeze(1) * (rows + 1) / 2).reshape(feature.shape)
+            else:
+                feature = low + (high - low) * (feature + 1) / 2
+            tensordict.set(out_key, feature)
+        return tensordict
+
+
+_SWAPPED = {nn.Linear: _MemberLinear, TanhModule: _MemberTanh}
+# modules whose forward only routes tensors, or maps them elementwise: right on member-major rows
+_AS_THEY_ARE = (nn.Sequential, nn.ModuleList, nn.ModuleDict, nn.Identity, nn.ReLU, nn.Tanh, nn.Sigmoid, nn.ELU,
+                nn.LeakyReLU, nn.GELU, nn.SiLU, MLP, TensorDictModule, TensorDictSequential, TensorDictParams,
+                _MemberLinear, _MemberTanh)
+
+
+def _reachable(module: nn.Module):
+    """``(module, parent)`` for every module ``module`` reaches, a torchrl loss's functional modules
+    included (kept out of ``_modules``, in its ``__dict__``)."""
+    seen, todo = set(), [(module, None)]
+    while todo:
+        m, parent = todo.pop()
+        if id(m) in seen:
+            continue
+        seen.add(id(m))
+        yield m, parent
+        todo.extend((c, m) for c in m._modules.values() if c is not None)
+        todo.extend((v, m) for v in vars(m).values() if isinstance(v, nn.Module))
+
+
+def _member_batchable(module: nn.Module) -> bool:
+    for m, parent in _reachable(module):
+        kind = type(m)
+        declared = getattr(kind, "member_batched", False)
+        # an RNN is run by its member-batched parent (the recurrent sequence models step it by hand)
+        rnn_of_declared = isinstance(m, nn.RNNBase) and getattr(type(parent), "member_batched", False)
+        if not (kind in _SWAPPED or kind in _AS_THEY_ARE or declared or rnn_of_declared):
+            return False
+    return True
+
+
+def _to_member_batched(module: nn.Module) -> None:
+    """Swap (in place: ``module`` is the population's own copy) the layers ``_SWAPPED`` names."""
+    for m, _ in _reachable(module):
+        if type(m) in _SWAPPED:
+            m.__class__ = _SWAPPED[type(m)]  # the same layer, parameters and all, with a member-aware forward
 
 
 class StackedModules:
@@ -31,9 +126,11 @@ class StackedModules:
             tensor two of a member's modules share (the encoder inside both losses) stays one
             tensor in the stack, so an update through one module is seen by the other, as alone.
 
-    ``call(name, td)`` runs member k's module on ``td[k]`` for every k at once. The members' own
-    modules are not updated while the stack trains: ``write_back()`` copies the stack into them,
-    ``pull()`` copies them into the stack (after a member's module was changed in place).
+    ``call(name, td)`` runs member k's module on ``td[k]`` for every k at once: in one call on the
+    stacked parameters where the module is member-batched (``batched[name]``), else under
+    ``torch.vmap``. The members' own modules are not updated while the stack trains:
+    ``write_back()`` copies the stack into them, ``pull()`` copies them into the stack (after a
+    member's module was changed in place).
     """
 
     def __init__(self, members: list[dict[str, nn.Module]]):
@@ -63,6 +160,11 @@ class StackedModules:
             if missing:
                 raise ValueError(f"{name!r}: parameters {missing[:3]} are not reachable by TensorDict.from_module")
         self._stacked_of = stacked
+        self.batched = {name: _member_batchable(module) for name, module in self.template.items()}
+        for name, module in self.template.items():
+            _to_member_batched(module)  # also right under vmap, where the weights look unstacked
+            if self.batched[name]:
+                self.params[name].to_module(module)  # for good: the copy runs on the stack itself
 
     def parameters(self, name: str) -> list[nn.Parameter]:
         """The stacked parameters of module ``name``, in the order of member 0's ``parameters()``."""
@@ -70,6 +172,8 @@ class StackedModules:
 
     def call(self, name: str, tensordict: TensorDictBase) -> TensorDictBase:
         module = self.template[name]
+        if self.batched[name]:
+            return module(tensordict)
 
         def one(params, td):
             with params.to_module(module):
@@ -158,7 +262,9 @@ class PopulationFleet(EnvBase):
     Member k keeps its randomness: it draws which systems it probes, their initial states and the
     observation noise from its own seeds, exactly as it would alone, and its bookkeeping (steps,
     instability) is its own. Only the physics is shared: one ``mujoco.batch.Batch`` of K x B
-    slots, advanced in one call per control step.
+    slots, advanced in one call per control step. The members' slot bookkeeping (systems, steps,
+    instability) lives in ``[K, B]`` tensors of this env, each member's a view of its row, so one
+    step updates all members in one op.
 
     Args:
         members: fast-backend ``FleetEnv``s of the same body, B, T and control step (their
@@ -187,10 +293,15 @@ class PopulationFleet(EnvBase):
         models = [model for m in members for model in m.models]
         threads = first._sim.nthread if nthread is None else int(nthread)
         self._sim = _FastBackend(first.body, first.layout, models, first.n_sub_steps, K * B, threads)
-        system0 = 0
+        self._system0 = torch.tensor([sum(m.num_systems for m in members[:k]) for k in range(K)]).unsqueeze(-1)
+        self._system_ids = torch.cat([m.system_ids for m in members])
+        self._labels = torch.cat([m.labels for m in members])
+        self._slots, self._steps, self._unstable = (torch.stack([getattr(m, a) for m in members])
+                                                    for a in ("_slots", "_steps", "_unstable"))
         for k, m in enumerate(members):
-            m._sim = _MemberSlots(self._sim, k * B, system0, B)
-            system0 += m.num_systems
+            m._sim = _MemberSlots(self._sim, k * B, int(self._system0[k]), B)
+            # views of this env's rows: a member's own reset and this env's step update the same tensors
+            m._slots, m._steps, m._unstable = self._slots[k], self._steps[k], self._unstable[k]
         self.action_spec = first.action_spec.expand(K, *first.action_spec.shape)
         self._action_shape = self.action_spec.shape
         self.observation_spec = first.observation_spec.expand(K, *first.observation_spec.shape)
@@ -225,12 +336,16 @@ class PopulationFleet(EnvBase):
         if not torch.isfinite(action).all():
             for k, m in enumerate(self.members):
                 m._check_action(action[k])  # names the member's systems
-        per_member = (x.split(self.num_probe) for x in step_backend(self._sim, action.flatten(0, 1)))
-        fields = [m._advance(*step) for m, step in zip(self.members, zip(*per_member))]
-        return TensorDict(_stack_fields(fields), batch_size=self.batch_size, device=self.device)
-
-
-def _stack_fields(fields: list[dict]) -> dict:
-    """The members' step fields (nested dicts of tensors) stacked on a new leading dim."""
-    return {key: (_stack_fields if isinstance(value, dict) else torch.stack)([f[key] for f in fields])
-            for key, value in fields[0].items()}
+        K, B = self.batch_size
+        obs, reward, unstable = (x.unflatten(0, (K, B)) for x in step_backend(self._sim, action.flatten(0, 1)))
+        # what a member draws, it draws from its own generators, in the order it draws them alone
+        for k, m in enumerate(self.members):
+            if m.reward_anomaly is not None:
+                reward[k] = m.reward_anomaly(reward[k], m._slots, m._steps, m._generator)
+        self._steps += 1
+        self._unstable |= unstable
+        obs = torch.stack([m._observed(o) for m, o in zip(self.members, obs)])
+        systems = self._slots + self._system0
+        fields = step_fields(obs, reward, self._steps, self.horizon, self._system_ids[systems], self._labels[systems],
+                             self._unstable)
+        return TensorDict(fields, batch_size=self.batch_size, device=self.device)

@@ -221,26 +221,33 @@ class SystemsEnv(EnvBase):
         return TensorDict(fields, batch_size=self.batch_size, device=self.device)
 
     def _fields(self, obs: torch.Tensor, reward: torch.Tensor | None) -> dict:
+        return step_fields(self._observed(obs), reward, self._steps, self.horizon, self.system_ids[self._slots],
+                           self.labels[self._slots], self._unstable)
+
+    def _observed(self, obs: torch.Tensor) -> torch.Tensor:
+        """What the observer sees of the clean states ``obs``: their noise drawn from this env's generator."""
         if self.obs_noise > 0:
             obs = torch.randn(obs.shape, generator=self._generator).mul_(self.obs_noise).add_(obs)
-        truncated = (self._steps >= self.horizon).unsqueeze(-1)
-        fields = {
-            keys.OBS: obs,
-            keys.STEP_COUNT: self._steps.clone().unsqueeze(-1),
-            keys.SYSTEM: {
-                "index": self.system_ids[self._slots],
-                "label": self.labels[self._slots],
-                "unstable": self._unstable.clone(),
-            },
-            keys.DONE: truncated.clone(),
-            keys.TRUNCATED: truncated,
-            keys.TERMINATED: torch.zeros_like(truncated),
-        }
-        if reward is not None:
-            fields[keys.REWARD] = torch.as_tensor(reward, dtype=torch.float32).reshape(*self.batch_size, 1)
-        return fields
+        return obs
 
     @property
     def system_index(self) -> torch.Tensor:
         """Which system (its ``system_ids`` entry) sits in each probing slot now."""
         return self.system_ids[self._slots]
+
+
+def step_fields(obs: torch.Tensor, reward: torch.Tensor | None, steps: torch.Tensor, horizon: int,
+                index: torch.Tensor, label: torch.Tensor, unstable: torch.Tensor) -> dict:
+    """The fields of a systems env's output tensordict, for a batch of any shape (slots ``steps.shape``)."""
+    truncated = (steps >= horizon).unsqueeze(-1)
+    fields = {
+        keys.OBS: obs,
+        keys.STEP_COUNT: steps.clone().unsqueeze(-1),
+        keys.SYSTEM: {"index": index, "label": label, "unstable": unstable.clone()},
+        keys.DONE: truncated.clone(),
+        keys.TRUNCATED: truncated,
+        keys.TERMINATED: torch.zeros_like(truncated),
+    }
+    if reward is not None:
+        fields[keys.REWARD] = torch.as_tensor(reward, dtype=torch.float32).reshape(*steps.shape, 1)
+    return fields

@@ -5,6 +5,7 @@ import os
 import pytest
 import torch
 from tensordict import TensorDict
+from tensordict.nn import TensorDictModule
 
 from components import registry
 from components.encoders import make_decoder, make_encoder
@@ -13,7 +14,7 @@ from components.registry import ENCODERS
 from intersad import keys
 from intersad.checkpoint import Checkpointer
 from intersad.losses import ReconstructionLoss, SENLoss
-from intersad.population import PopulationFleet, StackedModules
+from intersad.population import PopulationFleet, StackedModules, member_linear
 from intersad.replay import make_trajectory_buffer
 from intersad.training import Member, TrainSchedule, train, train_population
 
@@ -193,10 +194,15 @@ def test_stacked_modules_clip_each_member_as_torch_clips_it_alone():
             torch.testing.assert_close(stacked.grad[k], p.grad)
 
 
+@pytest.mark.parametrize("batched", [True, False], ids=["member-batched", "vmap"])
 @pytest.mark.parametrize("encoder", ["lstm", "gru"])
-def test_recurrent_models_under_vmap_equal_torchs_own_kernel(encoder):
+def test_recurrent_models_of_a_population_equal_torchs_own_kernel(encoder, batched):
     encs = [make_encoder(ENCODERS[encoder], 5, 2, hidden=6, embed_dim=3) for _ in range(3)]
+    for e in encs:
+        e.normalizer.fit(torch.randn(20, 5) * 3 + 1)  # members' own normalisers, stacked too
     stack = StackedModules([{"enc": e} for e in encs])
+    assert stack.batched["enc"]
+    stack.batched["enc"] = batched  # the vmap path is what any other model takes
     td = TensorDict({keys.OBS: torch.randn(3, 4, 7, 5), keys.ACTION: torch.rand(3, 4, 7, 2)}, [3, 4, 7])
     out = stack.call("enc", td)[keys.EMBEDDING]
     out.pow(2).sum().backward()
@@ -206,6 +212,34 @@ def test_recurrent_models_under_vmap_equal_torchs_own_kernel(encoder):
         alone.pow(2).sum().backward()
         for p, stacked in zip(e.parameters(), stack.parameters("enc")):
             torch.testing.assert_close(stacked.grad[k], p.grad)
+
+
+def test_the_shipped_models_run_member_batched_and_any_other_under_vmap():
+    for encoder, batched in (("lstm", True), ("gru", True), ("mlp", True), ("transformer", False)):
+        members = [_member(s, encoder=encoder) for s in (0, 1)]
+        stack = StackedModules([{**m.modules, "sen_loss": m.sen_loss} for m in members])
+        assert stack.batched == {"policy": True, "model_loss": batched, "sen_loss": batched}, encoder
+    # a layer the population does not know (LayerNorm): vmap, each member still its own
+    nets = [TensorDictModule(torch.nn.Sequential(torch.nn.Linear(3, 4), torch.nn.LayerNorm(4)), ["x"], ["y"])
+            for _ in range(2)]
+    for n in nets:
+        torch.nn.init.normal_(n.module[1].weight)
+    stack = StackedModules([{"net": n} for n in nets])
+    assert not stack.batched["net"]
+    td = TensorDict({"x": torch.randn(2, 5, 3)}, [2, 5])
+    out = stack.call("net", td)["y"]
+    for k, n in enumerate(nets):
+        torch.testing.assert_close(out[k], n(td[k].clone())["y"])
+
+
+def test_member_linear_is_each_members_own_product():
+    x, w, b = torch.randn(3, 4, 5, 2), torch.randn(3, 6, 2), torch.randn(3, 6)
+    out = member_linear(x, w, b)
+    assert out.shape == (3, 4, 5, 6)
+    for k in range(3):
+        torch.testing.assert_close(out[k], torch.nn.functional.linear(x[k], w[k], b[k]))
+    torch.testing.assert_close(member_linear(x.flatten(0, 1), w), torch.matmul(x, w.unsqueeze(1).mT).flatten(0, 1))
+    assert torch.equal(member_linear(x[0], w[0], b[0]), torch.nn.functional.linear(x[0], w[0], b[0]))
 
 
 def test_members_must_agree_and_differ_where_they_should():
