@@ -189,18 +189,20 @@ class _EncoderDecoderLoss(LossModule):
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         _check_present(tensordict, self.in_keys, type(self).__name__)
         td = tensordict.select(*self.in_keys)
+        # the error inside the encoder's parameters: a normalised error reads its normaliser's scale, which
+        # in a population's copy (intersad.population) is there only while they are in place
         with self.encoder_params.to_module(self.encoder, preserve_module_state=False):
             td = self.encoder(td)
-        with self.decoder_params.to_module(self.decoder, preserve_module_state=False):
-            td = self.decoder(td)
-        prediction, target = td.get(self.prediction_key), self._target(td)
-        if prediction.shape != target.shape:
-            raise ValueError(
-                f"{type(self).__name__}: prediction {self.prediction_key!r} has shape {tuple(prediction.shape)}, "
-                f"target has shape {tuple(target.shape)}"
-            )
-        lead = max(tensordict.batch_dims - 2, 0)
-        return TensorDict({self.loss_key: self._error(prediction, target.detach(), lead)}, batch_size=[])
+            with self.decoder_params.to_module(self.decoder, preserve_module_state=False):
+                td = self.decoder(td)
+            prediction, target = td.get(self.prediction_key), self._target(td)
+            if prediction.shape != target.shape:
+                raise ValueError(
+                    f"{type(self).__name__}: prediction {self.prediction_key!r} has shape "
+                    f"{tuple(prediction.shape)}, target has shape {tuple(target.shape)}"
+                )
+            error = self._error(prediction, target.detach(), max(tensordict.batch_dims - 2, 0))
+        return TensorDict({self.loss_key: error}, batch_size=[])
 
 
 class ReconstructionLoss(_EncoderDecoderLoss):

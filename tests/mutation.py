@@ -43,7 +43,7 @@ TESTS = {
     "intersad/systems.py": ["tests/test_fleet.py", "tests/test_bodies.py", "tests/test_population.py"],
     "intersad/fleet.py": ["tests/test_fleet.py", "tests/test_bodies.py"],
     "intersad/spec_edits.py": ["tests/test_defects.py"],
-    "intersad/losses.py": ["tests/test_losses.py"],
+    "intersad/losses.py": ["tests/test_losses.py", "tests/test_population.py"],  # a population's losses too
     "intersad/training.py": ["tests/test_training.py", "tests/test_population.py"],
     "intersad/population.py": ["tests/test_population.py"],
     "intersad/evaluation.py": ["tests/test_evaluation.py",

@@ -374,3 +374,25 @@ def test_normalized_reconstruction_is_the_mse_in_normalised_coordinates():
     expected = ((prediction - target) / scale).pow(2).mean()
     got = ReconstructionLoss(encoder, decoder, normalized=True)(td)[keys.LOSS_RECONSTRUCTION]
     torch.testing.assert_close(got, expected)
+
+
+@pytest.mark.parametrize("form", ["norm", "variance", "relative"])
+def test_each_leading_index_of_a_batch_gets_its_own_loss(form):
+    """A population's [K, B, T] batch: member k's losses are those of its [B, T] slice alone."""
+    batch = torch.stack([collected(seed) for seed in range(3)])
+    encoder = make_encoder(LSTMSeq, OBS, ACT, hidden=8, embed_dim=4)
+    encoder.fit_normalizer(batch[0] * 3)
+    decoder = make_decoder(LSTMSeq, OBS, ACT, hidden=8, embed_dim=4)
+    reward_decoder = make_decoder(LSTMSeq, OBS, ACT, target="reward", hidden=8, embed_dim=4)
+    losses = [SENLoss(small_policy(), encoder, form=form, relative_floor=0.1),
+              ReconstructionLoss(encoder, decoder), ReconstructionLoss(encoder, decoder, normalized=True),
+              RewardPredictionLoss(encoder, reward_decoder)]
+    for loss in losses:
+        together = loss(batch.clone())
+        assert all(v.shape == (3,) for v in together.values())
+        for k in range(3):
+            alone = loss(batch[k].clone())
+            for key, value in alone.items():
+                torch.testing.assert_close(together[key][k], value, msg=f"{type(loss).__name__} {key}")
+    with pytest.raises(ValueError, match="at least 2 systems on dim 1"):
+        losses[0](batch[:, :1].clone())

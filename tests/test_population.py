@@ -232,6 +232,53 @@ def test_the_shipped_models_run_member_batched_and_any_other_under_vmap():
         torch.testing.assert_close(out[k], n(td[k].clone())["y"])
 
 
+
+@pytest.mark.parametrize("clamp", [False, True])
+def test_a_populations_tanh_head_maps_as_torchrls_own_does(clamp):
+    from torchrl.modules import TanhModule
+
+    heads = [TanhModule(in_keys=["x"], out_keys=["y"], low=-torch.rand(2) - 0.5, high=torch.rand(2) + 0.5, clamp=clamp)
+             for _ in range(3)]
+    stack = StackedModules([{"head": h} for h in heads])
+    x = torch.randn(3, 4, 5, 2) * 3
+    x[:, 0] *= 100  # saturated: tanh is +-1 there, where the clamp (if any) acts
+    td = TensorDict({"x": x}, [3, 4, 5])
+    for batched in (True, False):  # stacked bounds, and under vmap (bounds that look unstacked)
+        stack.batched["head"] = batched
+        out = stack.call("head", td.clone())["y"]
+        for k, h in enumerate(heads):  # the same ops: the same floats
+            torch.testing.assert_close(out[k], h(td[k].clone())["y"], rtol=0, atol=0)
+
+
+def test_an_rnn_runs_member_batched_only_under_a_parent_that_steps_it():
+    class Mine(torch.nn.Module):  # declares nothing: the population cannot know how it runs its LSTM
+        def __init__(self):
+            super().__init__()
+            self.rnn = torch.nn.LSTM(3, 3, batch_first=True)
+
+        def forward(self, x):
+            return self.rnn(x)[0]
+
+    for net in (Mine, lambda: torch.nn.Sequential(torch.nn.LSTM(3, 3, batch_first=True))):
+        stack = StackedModules([{"net": TensorDictModule(net(), ["x"], ["y"])} for _ in range(2)])
+        assert not stack.batched["net"]
+
+
+def test_a_populations_normalized_reconstruction_is_each_members_own():
+    members = []
+    for seed in range(3):
+        torch.manual_seed(seed)
+        enc = make_encoder(ENCODERS["lstm"], 3, 2, hidden=6, embed_dim=3)
+        enc.normalizer.fit(torch.randn(50, 3) * (seed + 1) * torch.tensor([1.0, 10.0, 100.0]))
+        members.append({"loss": ReconstructionLoss(enc, make_decoder(ENCODERS["lstm"], 3, 2, hidden=6, embed_dim=3),
+                                                   normalized=True)})
+    stack = StackedModules(members)
+    assert stack.batched["loss"]
+    td = TensorDict({keys.OBS: torch.randn(3, 4, 5, 3) * 10, keys.ACTION: torch.rand(3, 4, 5, 2)}, [3, 4, 5])
+    together = stack.call("loss", td)[keys.LOSS_RECONSTRUCTION]
+    for k, m in enumerate(members):
+        torch.testing.assert_close(together[k], m["loss"](td[k].clone())[keys.LOSS_RECONSTRUCTION])
+
 def test_member_linear_is_each_members_own_product():
     x, w, b = torch.randn(3, 4, 5, 2), torch.randn(3, 6, 2), torch.randn(3, 6)
     out = member_linear(x, w, b)
