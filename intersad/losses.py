@@ -37,6 +37,11 @@ def _refuse_system_keys(module, name: str) -> None:
             raise ValueError(f"{name} reads {key!r}: the {keys.SYSTEM!r} sub-tree is for evaluation only")
 
 
+def _systems_dim(tensordict: TensorDictBase) -> int:
+    """The batch dim of the B systems: 0 in a ``[B, T]`` batch, 1 in a population's ``[K, B, T]``."""
+    return max(tensordict.batch_dims - 2, 0)
+
+
 def _check_present(tensordict: TensorDictBase, needed, loss_name: str) -> None:
     missing = [k for k in needed if k not in tensordict.keys(include_nested=True)]
     if missing:
@@ -122,7 +127,7 @@ class SENLoss(LossModule):
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         _check_present(tensordict, self.in_keys, type(self).__name__)
-        systems = max(tensordict.batch_dims - 2, 0)  # [B, T]; a population's [K, B, T]
+        systems = _systems_dim(tensordict)
         if tensordict.batch_size[systems] < 2:
             raise ValueError(f"SENLoss needs at least 2 systems on dim {systems}, got batch "
                              f"{tuple(tensordict.batch_size)}")
@@ -181,10 +186,10 @@ class _EncoderDecoderLoss(LossModule):
     def _target(self, td: TensorDictBase) -> torch.Tensor:
         raise NotImplementedError
 
-    def _error(self, prediction: torch.Tensor, target: torch.Tensor, lead: int) -> torch.Tensor:
-        if lead == 0:
+    def _error(self, prediction: torch.Tensor, target: torch.Tensor, systems: int) -> torch.Tensor:
+        if systems == 0:  # one batch: torch's own MSE, the floats the figures were measured with
             return F.mse_loss(prediction, target)
-        return (prediction - target).pow(2).flatten(lead).mean(-1)
+        return (prediction - target).pow(2).flatten(systems).mean(-1)  # one per leading index
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         _check_present(tensordict, self.in_keys, type(self).__name__)
@@ -201,7 +206,7 @@ class _EncoderDecoderLoss(LossModule):
                     f"{type(self).__name__}: prediction {self.prediction_key!r} has shape "
                     f"{tuple(prediction.shape)}, target has shape {tuple(target.shape)}"
                 )
-            error = self._error(prediction, target.detach(), max(tensordict.batch_dims - 2, 0))
+            error = self._error(prediction, target.detach(), _systems_dim(tensordict))
         return TensorDict({self.loss_key: error}, batch_size=[])
 
 
@@ -226,14 +231,14 @@ class ReconstructionLoss(_EncoderDecoderLoss):
     def _target(self, td):
         return torch.cat([td.get(keys.OBS), td.get(keys.ACTION)], dim=-1)
 
-    def _error(self, prediction, target, lead):
+    def _error(self, prediction, target, systems):
         if not self.normalized:
-            return super()._error(prediction, target, lead)
+            return super()._error(prediction, target, systems)
         obs_scale = self.encoder.normalizer.scale  # [obs_dim]; a population's [K, obs_dim]
         ones = obs_scale.new_ones(*obs_scale.shape[:-1], target.shape[-1] - obs_scale.shape[-1])
         scale = torch.cat([obs_scale, ones], -1)
         scale = scale.reshape(*scale.shape[:-1], *(1,) * (target.dim() - scale.dim()), scale.shape[-1])
-        return super()._error(prediction / scale, target / scale, lead)
+        return super()._error(prediction / scale, target / scale, systems)
 
 
 class RewardPredictionLoss(_EncoderDecoderLoss):
