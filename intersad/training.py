@@ -46,7 +46,8 @@ class TrainSchedule:
         lr_policy: Adam learning rate of the policy.
         grad_clip: max gradient norm of both networks (the authors' code: 0.1).
         checkpoint_every: iterations between checkpoints (0: only at the end).
-        log_every: iterations between logger writes.
+        log_every: iterations between logger writes (0: none). The warm-up computes SEN's metrics
+            (the embedding spread) only on those iterations, as it updates nothing by them.
         select_every: iterations between evaluations of ``train``'s ``select`` criterion after the
             warm-up (0: keep the last policy).
         snapshot_every: iterations between snapshots of a member's policy and encoder-decoder
@@ -242,6 +243,7 @@ class _Loop:
                                       < schedule.iterations * members[0].env.batch_size.numel())
         self.best = [{"score": float("inf"), "policy": None, "iteration": None} for _ in members]
         self.metrics: list[dict] = [{} for _ in members]
+        self.warmup_sen = None  # the warm-up's last SEN forward (its metrics)
 
     def member_batch(self, td, k):
         return td if self.K == 1 else td[k]
@@ -344,9 +346,11 @@ class _Loop:
         if sen_active:
             with timeit("sen"):
                 sen_td = self.update("sen_loss", self.policy_optim, batch)
-        elif self.sen:  # warm-up: no update, but the bar still shows the embedding spread
-            with torch.no_grad():
-                sen_td = self.nets.call("sen_loss", batch)
+        elif self.sen:  # warm-up: no update; the embedding spread only where it is logged (the bar keeps the last)
+            if self.warmup_sen is None or self.logs(iteration):
+                with torch.no_grad():
+                    self.warmup_sen = self.nets.call("sen_loss", batch)
+            sen_td = self.warmup_sen
         reward = batch["next", keys.REWARD].reshape(K, -1).mean(1)
         for k, m in enumerate(members):
             self.metrics[k] = {f"{m.name}/{key}": v.reshape(K)[k].item() for td in (model_td, sen_td)
@@ -379,8 +383,12 @@ class _Loop:
         short = [{key.rsplit("/", 1)[1]: v for key, v in d.items()} for d in self.metrics]
         return {key: sum(d[key] for d in short) / self.K for key in short[0]}
 
+    def logs(self, iteration: int) -> bool:
+        every = self.schedule.log_every
+        return bool(every) and iteration % every == 0
+
     def log(self, iteration: int) -> None:
-        if self.logger is None or iteration % self.schedule.log_every:
+        if self.logger is None or not self.logs(iteration):
             return
         # the loop's mean seconds per phase since the last log, as torchrl's scripts log them (a
         # population's with its first member's metrics: they are the whole population's)

@@ -196,6 +196,21 @@ def test_logs_every_log_every_and_checkpoints_every_checkpoint_every_and_at_the_
     assert saved == [9]  # checkpoint_every=0: only the end
 
 
+def test_the_warmup_runs_sen_forward_only_where_it_logs_and_log_every_0_logs_nothing():
+    env, policy, model_loss, sen = _parts()
+    calls, logger = [], _Recorder()
+    sen.register_forward_hook(lambda module, args, out: calls.append(torch.is_grad_enabled()))
+    train(env=env, policy=policy, model_loss=model_loss, sen_loss=sen, logger=logger, progress=False,
+          schedule=TrainSchedule(iterations=9, warmup=6, checkpoint_every=0, log_every=3))
+    # warm-up: its first iteration (the bar's first figures), then iterations 3 and 6; SEN updates 7-9
+    assert calls == [False, False, False, True, True, True]
+    assert ("InterSAD/embedding_spread", 3) in logger.logged and ("InterSAD/embedding_spread", 9) in logger.logged
+    logger.logged.clear()
+    train(env=env, policy=policy, model_loss=model_loss, sen_loss=sen, logger=logger, progress=False,
+          schedule=TrainSchedule(iterations=3, warmup=1, checkpoint_every=0, log_every=0))
+    assert logger.logged == []
+
+
 def test_sen_moves_the_policy_only_after_the_warmup_and_never_without_sen():
     def policy_after(iterations, warmup, sen_on=True):
         env, policy, model_loss, sen = _parts()
