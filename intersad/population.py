@@ -24,6 +24,7 @@ from __future__ import annotations
 
 import copy
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from tensordict import TensorDict, TensorDictBase, TensorDictParams
@@ -315,18 +316,27 @@ class PopulationFleet(EnvBase):
         mask = None
         if tensordict is not None and "_reset" in tensordict.keys():
             mask = tensordict["_reset"].reshape(self.batch_size)
-        outs = []
-        for k, m in enumerate(self.members):
-            if mask is None:
-                outs.append(m._reset())
-            elif mask[k].any():
-                outs.append(m._reset(TensorDict({"_reset": mask[k]}, batch_size=m.batch_size)))
-            else:
-                outs.append(None)  # not reset: torchrl keeps what it has for these entries
-        template = next((o for o in outs if o is not None), None)
-        if template is None:
+        # each member draws its systems and initial states as it would alone; the backend then
+        # restarts all of them in one reset, and each member draws its noise on what they show
+        resetting = [k for k in range(len(self.members)) if mask is None or mask[k].any()]
+        if not resetting:  # torchrl keeps what it has for entries not reset
             return self.full_done_spec.zero().update(self.full_observation_spec.zero())
-        return torch.stack([template.clone().zero_() if o is None else o for o in outs])
+        plans = []
+        for k in resetting:
+            m = self.members[k]
+            slots, chosen = m._choose(None if mask is None else mask[k])
+            plans.append((slots, chosen, m._initial_states(chosen.numpy())))
+        B, system0 = self.num_probe, self._system0.squeeze(-1).tolist()
+        systems, slots, states = zip(*[(chosen.numpy() + system0[k], slots.numpy() + k * B, states)
+                                       for k, (slots, chosen, states) in zip(resetting, plans)])
+        clean = self._sim.reset(np.concatenate(systems), np.concatenate(slots), np.concatenate(states))
+        outs, at = {}, 0
+        for k, (slots, chosen, _) in zip(resetting, plans):
+            n = len(slots)
+            outs[k] = self.members[k]._restarted(slots, chosen, torch.from_numpy(clean[at:at + n]))
+            at += n
+        template = outs[resetting[0]]
+        return torch.stack([outs[k] if k in outs else template.clone().zero_() for k in range(len(self.members))])
 
     def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
         action = tensordict[keys.ACTION]

@@ -164,10 +164,15 @@ class SystemsEnv(EnvBase):
         self._seed_systems(seed)
 
     def _reset(self, tensordict: TensorDictBase | None = None, **kwargs) -> TensorDictBase:
-        self._episode_rng_state = self.rng_state()
         mask = None
         if tensordict is not None and "_reset" in tensordict.keys():
             mask = tensordict["_reset"].reshape(self.batch_size)
+        slots, chosen = self._choose(mask)
+        return self._restarted(slots, chosen, self._reset_systems(chosen, slots))
+
+    def _choose(self, mask: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
+        """A reset's first half: the slots it restarts (``mask``, or all) and the systems they now hold."""
+        self._episode_rng_state = self.rng_state()
         slots = torch.arange(self.num_probe) if mask is None else mask.nonzero().squeeze(-1)
         if self.num_probe == self.num_systems:
             # every system has its own slot: a reset restarts it in place
@@ -182,9 +187,14 @@ class SystemsEnv(EnvBase):
         self._slots[slots] = chosen
         self._steps[slots] = 0
         self._unstable[slots] = False
+        return slots, chosen
+
+    def _restarted(self, slots: torch.Tensor, chosen: torch.Tensor, clean: torch.Tensor) -> TensorDictBase:
+        """A reset's second half: the output once the systems ``chosen`` restarted in ``slots`` at the
+        clean observations ``clean``, their reward anomaly reset and noise drawn."""
         obs = torch.empty(self.num_probe, self.observation_spec[keys.OBS].shape[-1])
         # index_copy_, not obs[slots] = ...: torch's 2-d index_put runs ~1000x slower on a busy 2-core machine
-        obs.index_copy_(0, slots, self._reset_systems(chosen, slots).to(torch.float32))
+        obs.index_copy_(0, slots, clean.to(torch.float32))
         if self.reward_anomaly is not None:
             self.reward_anomaly.reset(chosen, slots, self._generator)
         return self._output(obs, reward=None)

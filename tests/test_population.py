@@ -115,14 +115,17 @@ def test_population_fleet_members_draw_exactly_what_they_draw_alone():
 
 
 def test_a_partial_reset_restarts_only_the_members_and_slots_it_names():
-    kw = dict(num_systems=6, num_probe=3, horizon=5, obs_noise=0.0, anomaly_ratio=0.0)
+    kw = dict(num_systems=6, num_probe=3, horizon=5, obs_noise=0.05, anomaly_ratio=0.0)
     fleet = PopulationFleet([registry.make_fleet("cheetah", **kw, seed=s) for s in (1, 2)])
-    out = fleet.reset()
+    alone = registry.make_fleet("cheetah", **kw, seed=2)
+    out, solo = fleet.reset(), alone.reset()
     out = fleet.step(out.set(keys.ACTION, torch.ones(2, 3, 6)))[keys.NEXT]
+    solo = alone.step(solo.set(keys.ACTION, torch.ones(3, 6)))[keys.NEXT]
     mask = torch.zeros(2, 3, 1, dtype=torch.bool)
     mask[1, 0] = True
     # torchrl keeps the entries not reset from the input (what a collector's carrier holds)
     again = fleet.reset(out.clone().set("_reset", mask))
+    assert (again[1] == alone.reset(solo.clone().set("_reset", mask[1]))).all()  # the member's own draws
     assert again[keys.STEP_COUNT].squeeze(-1).tolist() == [[1, 1, 1], [0, 1, 1]]  # member 1's slot 0 restarted
     assert fleet.members[0]._steps.tolist() == [1, 1, 1] and fleet.members[1]._steps.tolist() == [0, 1, 1]
     assert not torch.equal(again[keys.OBS][1, 0], out[keys.OBS][1, 0])
