@@ -253,24 +253,6 @@ def test_unstable_system_is_frozen_and_flagged_while_the_rest_goes_on(backend):
     assert not fleet.reset()[keys.UNSTABLE].any()  # a new probe starts clean
 
 
-def test_benchmark_script_prints_its_json_last():
-    """benchmarks/fleet_step.py at a tiny size: the last line carries every key the README names."""
-    import json
-    import subprocess
-    import sys
-    from pathlib import Path
-
-    root = Path(__file__).resolve().parents[1]
-    out = subprocess.run([sys.executable, "benchmarks/fleet_step.py", "--systems", "8", "--steps", "12",
-                          "--reference-steps", "3", "--rounds", "2"],
-                         cwd=root, capture_output=True, text=True, check=True)
-    result = json.loads(out.stdout.strip().splitlines()[-1])
-    for key in ("fast_steps_per_s", "reference_steps_per_s", "raw_mujoco_steps_per_s", "build_1000_s"):
-        assert result[key] > 0, key
-    assert result["body"] == "cheetah" and result["systems"] == 8
-    assert len(result["rounds"]["fast"]) == 2
-
-
 def test_fast_backend_does_not_depend_on_thread_count():
     """Each slot keeps its own MjData (warm start included), so threads only split the work."""
     kwargs = dict(num_systems=12, anomaly_ratio=0.25, num_probe=6, horizon=3, seed=4)

@@ -423,24 +423,3 @@ def test_a_module_call_does_not_search_sys_path(monkeypatch):
                         classmethod(lambda cls, name, *a, **k: searched.append(name) or find_spec(cls, name, *a, **k)))
     policy(td.clone())
     assert searched == []
-
-
-def test_the_training_speed_benchmark_prints_its_json_last():
-    """benchmarks/train_step.py at a tiny size: the issue's JSON keys, a floor below the loop, a bad size refused."""
-    import json
-    import subprocess
-    import sys
-    from pathlib import Path
-
-    root = Path(__file__).resolve().parents[1]
-    run = [sys.executable, "benchmarks/train_step.py", "--k", "1", "2", "--rounds", "1", "--warmup-iterations", "20",
-           "--sen-iterations", "20", "--skip", "10", "--floor-iterations", "5"]
-    out = subprocess.run(run, cwd=root, capture_output=True, text=True, check=True)
-    result = json.loads(out.stdout.strip().splitlines()[-1])
-    assert result["body"] == "cheetah" and set(result["k"]) == {"1", "2"} and result["extrapolated"]
-    for k, r in result["k"].items():
-        assert r["iterations_per_s"] == pytest.approx(int(k) * 4500 / r["full_training_s"])
-        assert 0 < r["floor_training_s"] < r["full_training_s"]
-        assert set(r["floor_ms"]) == {"collect", "model", "sen", "sen_forward"}
-    bad = subprocess.run([*run[:-6], "--skip", "5"], cwd=root, capture_output=True, text=True)
-    assert bad.returncode == 2 and "--skip=5 must be a multiple of train.log_every=10" in bad.stderr

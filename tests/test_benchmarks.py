@@ -1,0 +1,41 @@
+"""The benchmark scripts at tiny sizes: they run and their last line carries the keys the README names.
+
+They run as subprocesses, on the package as it is on disk, so they are kept apart from the modules'
+own tests (a mutation run, tests/mutation.py, would run them without effect for every mutant).
+"""
+
+import json
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+ROOT = Path(__file__).resolve().parents[1]
+
+
+def test_the_fleet_benchmark_prints_its_json_last():
+    """benchmarks/fleet_step.py at a tiny size: the last line carries every key the README names."""
+    out = subprocess.run([sys.executable, "benchmarks/fleet_step.py", "--systems", "8", "--steps", "12",
+                          "--reference-steps", "3", "--rounds", "2"],
+                         cwd=ROOT, capture_output=True, text=True, check=True)
+    result = json.loads(out.stdout.strip().splitlines()[-1])
+    for key in ("fast_steps_per_s", "reference_steps_per_s", "raw_mujoco_steps_per_s", "build_1000_s"):
+        assert result[key] > 0, key
+    assert result["body"] == "cheetah" and result["systems"] == 8
+    assert len(result["rounds"]["fast"]) == 2
+
+
+def test_the_training_speed_benchmark_prints_its_json_last():
+    """benchmarks/train_step.py at a tiny size: the keys the README names, a floor under the loop, bad sizes refused."""
+    run = [sys.executable, "benchmarks/train_step.py", "--k", "1", "2", "--rounds", "1", "--warmup-iterations", "20",
+           "--sen-iterations", "20", "--skip", "10", "--floor-iterations", "5"]
+    out = subprocess.run(run, cwd=ROOT, capture_output=True, text=True, check=True)
+    result = json.loads(out.stdout.strip().splitlines()[-1])
+    assert result["body"] == "cheetah" and set(result["k"]) == {"1", "2"} and result["extrapolated"]
+    for k, r in result["k"].items():
+        assert r["iterations_per_s"] == pytest.approx(int(k) * 4500 / r["full_training_s"])
+        assert 0 < r["floor_training_s"] < r["full_training_s"]
+        assert set(r["floor_ms"]) == {"collect", "model", "sen", "sen_forward"}
+    bad = subprocess.run([*run[:-6], "--skip", "5"], cwd=ROOT, capture_output=True, text=True)
+    assert bad.returncode == 2 and "--skip=5 must be a multiple of train.log_every=10" in bad.stderr
