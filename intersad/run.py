@@ -67,7 +67,8 @@ RESUME_FREE = ("seed", "train.seeds", "train.population", "run_dir", "progress",
                "baselines.rra_rounds", "baselines.search", "test.obs_noise", "test.embedding", "baselines.detectors",
                "baselines.ddpg_detector",
                # the search's final pick is recomputed from its checkpointed candidates on every run
-               "search.finalists", "proxy.validation")
+               "search.finalists", "proxy.validation",
+               "proxy.n_jobs")  # where the proxy's detector fits run, not what they give
 
 
 def _member_part(seed: int | None, candidate: int = 0) -> str:

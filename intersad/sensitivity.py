@@ -20,8 +20,9 @@ from dataclasses import dataclass
 
 import mujoco
 import numpy as np
+from joblib import Parallel, delayed
 
-from intersad.detectors import as_detector, seeded
+from intersad.detectors import as_detector, fit_scores, seeded
 from intersad.evaluation import probe
 from intersad.features import features
 from intersad.fleet import FleetEnv, _as_body
@@ -99,6 +100,9 @@ class SensitivityProxy:
         body: a ``Body``.
         detectors: ``{name: detector}``, the unfitted detectors the probe is scored with.
         seed: draws the perturbations, their placement, initial states and noise.
+        n_jobs: processes the groups' detector fits run in (joblib's ``n_jobs``: 1 in this process,
+            -1 every CPU). A fit is most of a score (cheetah: 8 IsolationForest fits of ~0.12 s
+            against a 0.12 s probe), and each fit is seeded, so the scores are the same for any value.
         fleet_kwargs: ``FleetEnv`` settings; give the test protocol's (``obs_noise``,
             ``control_timestep``, ``reset``, ``mass``, ``horizon``) so the proxy asks about the probe
             the test will run.
@@ -106,10 +110,12 @@ class SensitivityProxy:
 
     def __init__(self, body, *, ranges: PerturbationRanges = PerturbationRanges(), num_normal: int = 450,
                  per_group: int = 50, draws: int = 2, detectors: dict, feature: str = "state", seed: int = 0,
-                 **fleet_kwargs):
+                 n_jobs: int = 1, **fleet_kwargs):
         if num_normal < 1 or per_group < 1 or draws < 1:
             raise ValueError(f"SensitivityProxy needs num_normal, per_group and draws >= 1, "
                              f"got {num_normal}, {per_group}, {draws}")
+        if not isinstance(n_jobs, int) or isinstance(n_jobs, bool) or n_jobs == 0:
+            raise ValueError(f"SensitivityProxy: n_jobs must be a nonzero int (joblib's), got {n_jobs!r}")
         detectors = {name: as_detector(d) for name, d in dict(detectors).items()}
         if not detectors:
             raise ValueError("SensitivityProxy needs at least one detector (field 'detectors')")
@@ -130,19 +136,19 @@ class SensitivityProxy:
         order = rng.permutation(len(systems))  # no group sits in a block of probing slots
         self.fleet = FleetEnv(body, [systems[i] for i in order], seed=seed, **fleet_kwargs)
         self.group_of = np.asarray(group_of)[order]
-        self.detectors, self.feature, self.seed = detectors, feature, seed
+        self.detectors, self.feature, self.seed, self.n_jobs = detectors, feature, seed, n_jobs
+        self._rows = [np.flatnonzero((self.group_of == -1) | (self.group_of == g)) for g in range(len(self.groups))]
 
     def scores(self, policy) -> dict[str, dict[str, float]]:
         """``{detector: {"kind/draw": ROC-AUC}}`` under ``policy`` (same initial states and noise every call)."""
         self.fleet.set_seed(self.seed)
         x = features(probe(self.fleet, policy), kind=self.feature)
-        out = {}
-        for name, unfitted in self.detectors.items():
-            out[name] = {}
-            for g, group in enumerate(self.groups):
-                rows = np.flatnonzero((self.group_of == -1) | (self.group_of == g))
-                detector = seeded(unfitted, self.seed)
-                out[name][group] = roc_auc(self.group_of[rows] == g, detector.fit(x[rows]).decision_scores_)
+        fits = [(name, g) for name in self.detectors for g in range(len(self.groups))]
+        fitted = Parallel(n_jobs=self.n_jobs)(delayed(fit_scores)(seeded(self.detectors[name], self.seed),
+                                                                  x[self._rows[g]]) for name, g in fits)
+        out = {name: {} for name in self.detectors}
+        for (name, g), anomaly_scores in zip(fits, fitted):
+            out[name][self.groups[g]] = roc_auc(self.group_of[self._rows[g]] == g, anomaly_scores)
         return out
 
     def best_detector(self, policy) -> tuple[str, float]:

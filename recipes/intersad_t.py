@@ -26,6 +26,7 @@ from intersad.config import (
     enough_test_anomalies,
     integer,
     interval,
+    n_jobs,
     number,
     numbers,
     one_line_errors,
@@ -55,7 +56,7 @@ RULES = {
     **SEARCH_RULES, "search.finalists": integer(min=0), "proxy.validation": integer(min=0),
     "proxy.num_normal": integer(min=2), "proxy.per_group": integer(min=1), "proxy.draws": integer(min=1),
     **{f"proxy.{kind}": optional(interval) for kind in KINDS},
-    "proxy.detectors": rule("detector", many=True), "proxy.seed_offset": integer(min=0),
+    "proxy.detectors": rule("detector", many=True), "proxy.seed_offset": integer(min=0), "proxy.n_jobs": n_jobs,
     "train.population": boolean, "sen.form": choice(*SEN_FORMS), "model.normalize_obs": boolean,
     "baselines.random": boolean, "baselines.paper_loop": boolean, "baselines.ddpg": boolean,
     "baselines.ablations": subset(*ABLATIONS), "baselines.ddpg_detector": rule("detector"),
@@ -113,7 +114,7 @@ def main(cfg: DictConfig) -> None:
     def proxy(seed, fresh=0):  # fresh > 0: a validator, drawn apart from every seed's search proxy
         return SensitivityProxy(registry.body(cfg.env.body), ranges=ranges, num_normal=p.num_normal,
                                 per_group=p.per_group, draws=p.draws, detectors=proxy_detectors, feature=feature,
-                                seed=p.seed_offset + seed + 1_000_000 * fresh, **protocol)
+                                seed=p.seed_offset + seed + 1_000_000 * fresh, n_jobs=p.n_jobs, **protocol)
 
     # Every trained method once per training seed; each seed's results are its own, the table pools them.
     methods = []

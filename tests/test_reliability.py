@@ -65,6 +65,7 @@ BAD = [
     ("intersad_t", "train.anomaly_ratio=1.0", "train.anomaly_ratio=1.0: must be a finite number >= 0 and < 1"),
     ("intersad_t", "test.anomaly_ratio=1.5", "test.anomaly_ratio=1.5: must be a finite number > 0 and < 1"),
     ("intersad_t", "test.repeats=0", "test.repeats=0: must be an int >= 1"),
+    ("intersad_t", "proxy.n_jobs=0", "proxy.n_jobs=0: must be a nonzero int (joblib's n_jobs"),
     ("intersad_t", "test.num_systems=0", "test.num_systems=0: must be an int >= 2"),
     ("intersad_t", "test.num_systems=5", "test.num_systems=5 with test.anomaly_ratio=0.1: 0 anomalous systems"),
     ("intersad_t", "test.detector=bogus", "test.detector=bogus: unknown detector 'bogus'; short names: ['copod'"),

@@ -67,6 +67,10 @@ def test_proxy_picks_the_detector_that_reads_the_probe_best():
     means = {d: np.mean(list(s.values())) for d, s in scores.items()}
     name, value = proxy.best_detector(probe)
     assert set(scores) == {"iforest", "lof"} and value == max(means.values()) == proxy(probe) and means[name] == value
+    # the fits in two worker processes: every score the same, to the bit
+    parallel = SensitivityProxy(CHEETAH, num_normal=150, per_group=15, obs_noise=0.02, seed=2, n_jobs=2,
+                                detectors={"iforest": IForest(), "lof": LOF()})
+    assert parallel.scores(probe) == scores
 
 
 def test_proxy_refuses_an_empty_fleet_or_no_kind():
@@ -79,6 +83,8 @@ def test_proxy_refuses_an_empty_fleet_or_no_kind():
         SensitivityProxy(CHEETAH, ranges=PerturbationRanges(**OFF), detectors=one)
     with pytest.raises(ValueError, match="detectors"):
         SensitivityProxy(CHEETAH, detectors={})
+    with pytest.raises(ValueError, match="n_jobs must be a nonzero int"):
+        SensitivityProxy(CHEETAH, detectors=one, n_jobs=0)
     with pytest.raises(TypeError, match="detector contract"):
         SensitivityProxy(CHEETAH, num_normal=5, per_group=1, detectors={"iforest": IForest(), "bogus": object()})
     with pytest.raises(ValueError, match="PerturbationRanges.gear"):
