@@ -247,7 +247,7 @@ class _MemberSlots:
     def __init__(self, shared: _FastBackend, slot0: int, system0: int, num_probe: int):
         self.shared, self.slot0, self.system0, self.num_probe = shared, slot0, system0, num_probe
 
-    def reset(self, systems, slots, states):
+    def reset(self, systems, slots, states):  # a member reset on its own (the population resets all at once)
         return self.shared.reset(systems + self.system0, slots + self.slot0, states)
 
     def step(self, action):
@@ -294,13 +294,14 @@ class PopulationFleet(EnvBase):
         models = [model for m in members for model in m.models]
         threads = first._sim.nthread if nthread is None else int(nthread)
         self._sim = _FastBackend(first.body, first.layout, models, first.n_sub_steps, K * B, threads)
-        self._system0 = torch.tensor([sum(m.num_systems for m in members[:k]) for k in range(K)]).unsqueeze(-1)
+        self._offsets = [sum(m.num_systems for m in members[:k]) for k in range(K)]  # member k's systems' first index
+        self._system0 = torch.tensor(self._offsets).unsqueeze(-1)
         self._system_ids = torch.cat([m.system_ids for m in members])
         self._labels = torch.cat([m.labels for m in members])
         self._slots, self._steps, self._unstable = (torch.stack([getattr(m, a) for m in members])
                                                     for a in ("_slots", "_steps", "_unstable"))
         for k, m in enumerate(members):
-            m._sim = _MemberSlots(self._sim, k * B, int(self._system0[k]), B)
+            m._sim = _MemberSlots(self._sim, k * B, self._offsets[k], B)
             # views of this env's rows: a member's own reset and this env's step update the same tensors
             m._slots, m._steps, m._unstable = self._slots[k], self._steps[k], self._unstable[k]
         self.action_spec = first.action_spec.expand(K, *first.action_spec.shape)
@@ -326,8 +327,8 @@ class PopulationFleet(EnvBase):
             m = self.members[k]
             slots, chosen = m._choose(None if mask is None else mask[k])
             plans.append((slots, chosen, m._initial_states(chosen.numpy())))
-        B, system0 = self.num_probe, self._system0.squeeze(-1).tolist()
-        systems, slots, states = zip(*[(chosen.numpy() + system0[k], slots.numpy() + k * B, states)
+        B = self.num_probe
+        systems, slots, states = zip(*[(chosen.numpy() + self._offsets[k], slots.numpy() + k * B, states)
                                        for k, (slots, chosen, states) in zip(resetting, plans)])
         clean = self._sim.reset(np.concatenate(systems), np.concatenate(slots), np.concatenate(states))
         outs, at = {}, 0

@@ -103,6 +103,9 @@ def test_population_fleet_members_draw_exactly_what_they_draw_alone():
         outs = [f.step(o.set(keys.ACTION, a[k]))[keys.NEXT] for k, (f, o) in enumerate(zip(alone, outs))]
     for k in range(3):  # a member's physics is its window on the shared batch
         assert (fleet.members[k].physics_state() == alone[k].physics_state()).all()
+    # a member reset on its own restarts its own systems, in its window of the shared batch
+    assert (fleet.members[2].reset() == alone[2].reset()).all()
+    assert (fleet.members[2].physics_state() == alone[2].physics_state()).all()
     one, solo = PopulationFleet([registry.make_fleet("cheetah", **kw, seed=9)]), registry.make_fleet("cheetah", **kw,
                                                                                                      seed=9)
     assert one.batch_size == (1, 4) and (one.reset()[0] == solo.reset()).all()
