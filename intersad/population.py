@@ -327,10 +327,10 @@ class PopulationFleet(EnvBase):
             m = self.members[k]
             slots, chosen = m._choose(None if mask is None else mask[k])
             plans.append((slots, chosen, m._initial_states(chosen.numpy())))
-        B = self.num_probe
-        systems, slots, states = zip(*[(chosen.numpy() + self._offsets[k], slots.numpy() + k * B, states)
-                                       for k, (slots, chosen, states) in zip(resetting, plans)])
-        clean = self._sim.reset(np.concatenate(systems), np.concatenate(slots), np.concatenate(states))
+        B = self.num_probe  # member k's systems and slots, as indices of the shared batch
+        shared = [(chosen.numpy() + self._offsets[k], slots.numpy() + k * B, states)
+                  for k, (slots, chosen, states) in zip(resetting, plans)]
+        clean = self._sim.reset(*(np.concatenate(column) for column in zip(*shared)))
         outs, at = {}, 0
         for k, (slots, chosen, _) in zip(resetting, plans):
             n = len(slots)
