@@ -103,9 +103,6 @@ def test_population_fleet_members_draw_exactly_what_they_draw_alone():
         outs = [f.step(o.set(keys.ACTION, a[k]))[keys.NEXT] for k, (f, o) in enumerate(zip(alone, outs))]
     for k in range(3):  # a member's physics is its window on the shared batch
         assert (fleet.members[k].physics_state() == alone[k].physics_state()).all()
-    # a member reset on its own restarts its own systems, in its window of the shared batch
-    assert (fleet.members[2].reset() == alone[2].reset()).all()
-    assert (fleet.members[2].physics_state() == alone[2].physics_state()).all()
     one, solo = PopulationFleet([registry.make_fleet("cheetah", **kw, seed=9)]), registry.make_fleet("cheetah", **kw,
                                                                                                      seed=9)
     assert one.batch_size == (1, 4) and (one.reset()[0] == solo.reset()).all()
@@ -115,6 +112,20 @@ def test_population_fleet_members_draw_exactly_what_they_draw_alone():
         fleet.step(fleet.reset().set(keys.ACTION, bad))
     with pytest.raises(RuntimeError, match="stepped by its population"):
         fleet.members[0].step(out[0].set(keys.ACTION, torch.zeros(4, 6)))
+
+
+def test_a_member_reset_on_its_own_restarts_its_own_systems_in_its_window():
+    kw = dict(num_systems=4, num_probe=4, horizon=3, obs_noise=0.0)
+    # member 2's systems differ from member 1's (all normal), so a member reaching for another's shows
+    fleet = PopulationFleet([registry.make_fleet("cheetah", **kw, anomaly_ratio=r, seed=s)
+                             for r, s in ((0.0, 1), (0.0, 2), (0.5, 3))])
+    alone = registry.make_fleet("cheetah", **kw, anomaly_ratio=0.5, seed=3)
+    out, _ = fleet.reset(), alone.reset()
+    solo = alone.reset()
+    assert (fleet.members[2].reset() == solo).all()  # its second reset, as alone's
+    actions = torch.ones(3, 4, 6)
+    moved = fleet.step(out.set(keys.ACTION, actions))[keys.NEXT]
+    assert torch.equal(moved[keys.OBS][2], alone.step(solo.set(keys.ACTION, actions[2]))[keys.NEXT][keys.OBS])
 
 
 def test_a_partial_reset_restarts_only_the_members_and_slots_it_names():
