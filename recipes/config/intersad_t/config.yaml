@@ -58,7 +58,7 @@ proxy:               # the search's label-free objective (intersad/sensitivity.p
   detectors: [iforest]  # InterSAD-T's detector: the one of these that reads its probe best on the proxy
   seed_offset: 100000  # proxy seed = seed_offset + training seed (apart from training and test fleets)
   validation: 2        # fresh proxies the finalists are re-scored on (proxy seed + 1000000 v, v = 1, 2...)
-  n_jobs: -1           # processes of its detector fits (joblib: -1 every CPU, 1 this one); scores do not depend on it
+  n_jobs: 1            # processes of its detector fits (joblib: -1 every CPU, 1 this one); scores do not depend on it
 
 policy:              # the paper loop's (and DDPG's) policy: a short name and its arguments, or _target_
   name: mlp            # components/registry.py POLICIES
