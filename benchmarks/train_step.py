@@ -161,8 +161,7 @@ def floor(cfg, k: int, iterations: int = 200) -> dict:
     # the warm-up runs SEN's forward on its logged iterations only (training.TrainSchedule.log_every)
     warm = ms["collect"] + ms["model"] + ms["sen_forward"] / cfg.train.log_every
     sen = ms["collect"] + ms["model"] + ms["sen"]
-    return {"floor_training_s": (cfg.train.warmup * warm + (cfg.train.iterations - cfg.train.warmup) * sen) / 1000,
-            "floor_ms": ms}
+    return {"floor_training_s": _full_training(cfg, warm, sen) / 1000, "floor_ms": ms}
 
 
 def measure(cfg, k: int, warmup_its: int, sen_its: int, skip: int, update_threads: int | None) -> dict:
@@ -178,10 +177,15 @@ def measure(cfg, k: int, warmup_its: int, sen_its: int, skip: int, update_thread
 
     warm = per_iteration(skip, warmup_its)
     sen = per_iteration(warmup_its + skip, warmup_its + sen_its)
-    full = cfg.train.warmup * warm + (cfg.train.iterations - cfg.train.warmup) * sen
+    full = _full_training(cfg, warm, sen)
     return {"iterations_per_s": k * cfg.train.iterations / full, "full_training_s": full,
             "warmup_iteration_ms": 1000 * warm, "sen_iteration_ms": 1000 * sen,
             "timed_iterations": {"warmup": warmup_its - skip, "sen": sen_its - skip}}
+
+
+def _full_training(cfg, warm: float, sen: float) -> float:
+    """A full training's time from a warm-up and a SEN iteration's (``train.warmup`` of ``train.iterations``)."""
+    return cfg.train.warmup * warm + (cfg.train.iterations - cfg.train.warmup) * sen
 
 
 def _median(rounds: list[dict], key: str) -> dict:
