@@ -3,11 +3,14 @@
 Each takes its estimator's arguments plus ``contamination`` (the share of systems ``labels_`` and
 ``predict`` flag). ``DeepSVDD`` wraps PyOD's (``pip install -e ".[pyod]"``), which needs the
 feature count at construction: it is built at ``fit``. Other PyOD detectors need no wrapper; the
-short names of all of them are in ``components/registry.py``.
+short names of all of them are in ``components/registry.py``. ``BatchIForest`` is the same
+isolation forest grown in vectorised numpy, all trees at once: the sensitivity proxy's stand-in
+for ``IForest`` (``proxy.surrogates``), fitted hundreds of times a search.
 """
 
 from __future__ import annotations
 
+import numpy as np
 from sklearn.ensemble import IsolationForest
 from sklearn.neighbors import LocalOutlierFactor
 from sklearn.pipeline import make_pipeline
@@ -32,6 +35,94 @@ class IForest(SklearnDetector):
     def make_estimator(self):
         return IsolationForest(n_estimators=self.n_estimators, max_samples=self.max_samples,
                                max_features=self.max_features, random_state=self.random_state, n_jobs=self.n_jobs)
+
+
+def _average_path(n) -> np.ndarray:
+    """c(n): the mean path length of an unsuccessful search in a binary search tree of n points
+    (Liu, Ting & Zhou 2008), the depth an isolation tree's leaf of n points still stands for."""
+    n = np.asarray(n, dtype=float)
+    out = np.zeros_like(n)
+    out[n == 2] = 1.0
+    big = n > 2
+    out[big] = 2.0 * (np.log(n[big] - 1.0) + np.euler_gamma) - 2.0 * (n[big] - 1.0) / n[big]
+    return out
+
+
+class BatchIForest(Detector):
+    """Isolation Forest (Liu, Ting & Zhou 2008) grown level by level for all trees at once in numpy.
+
+    The algorithm of scikit-learn's ``IsolationForest`` with its defaults: each tree isolates
+    ``min(max_samples, n)`` rows drawn without replacement by splits on a uniformly drawn feature at
+    a uniform threshold between the node's extremes, to depth ``ceil(log2(max_samples))``; a row's
+    score is ``2 ** (-mean path length / c(max_samples))``, a leaf of m rows adding ``c(m)``. It differs
+    in its random numbers only (and in a node whose drawn feature is constant becoming a leaf, where
+    scikit-learn draws another feature). scikit-learn grows each tree in its own Python call (~0.4 s
+    for 100 trees on 500 rows); here the forest is ~20 numpy calls a level (~10 ms).
+    """
+
+    def __init__(self, n_estimators: int = 100, max_samples: int = 256, random_state=None,
+                 contamination: float = 0.1):
+        self.n_estimators = n_estimators
+        self.max_samples = max_samples
+        self.random_state = random_state
+        self.contamination = contamination
+
+    def _fit_scores(self, X):
+        if not (isinstance(self.n_estimators, int) and self.n_estimators >= 1):
+            raise ValueError(f"BatchIForest: n_estimators={self.n_estimators!r} must be an int >= 1")
+        if not (isinstance(self.max_samples, int) and self.max_samples >= 2):
+            raise ValueError(f"BatchIForest: max_samples={self.max_samples!r} must be an int >= 2")
+        rng = np.random.default_rng(self.random_state)
+        n, d = X.shape
+        trees, psi = self.n_estimators, min(self.max_samples, n)
+        depth = max(int(np.ceil(np.log2(psi))), 1)
+        # every tree a complete binary tree of `nodes` slots (node k's children 2k+1, 2k+2), all trees
+        # in flat arrays: tree t's node k at t * nodes + k
+        nodes = 2 ** (depth + 1) - 1
+        feature, threshold = np.zeros(trees * nodes, dtype=np.int32), np.zeros(trees * nodes)
+        child = np.repeat(np.arange(trees * nodes, dtype=np.int32), 2)  # [2g, 2g + 1]: left, right; a leaf: itself
+        size = np.zeros(trees * nodes, dtype=np.int32)
+        tree = np.repeat(np.arange(trees, dtype=np.int32), psi)  # each sampled row's tree
+        rows = (np.argpartition(rng.random((trees, n)), psi - 1, axis=1)[:, :psi] * d).ravel()  # no replacement
+        at = tree * nodes  # each sampled row's node, flat
+        for level in range(depth):
+            first, width = 2 ** level - 1, 2 ** level  # this level's slots of each tree
+            slots = (np.arange(trees)[:, None] * nodes + first + np.arange(width)).ravel()
+            feature[slots] = rng.integers(0, d, size=slots.size)
+            values = np.take(X.ravel(), rows + np.take(feature, at))
+            here = at % nodes >= first  # rows not isolated in a leaf above
+            group = (tree * width + at % nodes - first)[here]  # the row's slot among `slots`
+            lo, hi = np.full(slots.size, np.inf), np.full(slots.size, -np.inf)
+            np.minimum.at(lo, group, values[here])
+            np.maximum.at(hi, group, values[here])
+            count = np.bincount(group, minlength=slots.size)
+            size[slots] = count
+            can = (count > 1) & (hi > lo)  # the rest become leaves
+            split = slots[can]
+            threshold[split] = lo[can] + rng.random(split.size) * (hi[can] - lo[can])
+            k = split % nodes
+            child[2 * split], child[2 * split + 1] = split + k + 1, split + k + 2
+            at = np.take(child, 2 * at + (values > np.take(threshold, at)))
+        size += (np.bincount(at, minlength=size.size) * (size == 0)).astype(np.int32)  # the last level's leaves
+        self.feature_, self.threshold_nodes_, self.child_ = feature, threshold, child
+        self.depth_, self.nodes_ = depth, nodes
+        # a leaf's path: its depth, plus c(its rows) for the rows it did not isolate
+        self.extra_ = _average_path(np.arange(psi + 1))[size] + np.tile(np.floor(np.log2(np.arange(nodes) + 1)), trees)
+        self.scale_ = float(_average_path(psi))
+        return self._score(X)
+
+    def _score(self, X):
+        """2 ** (-mean path / c(psi)): each row walks every tree at once, one level per step."""
+        n, d = X.shape
+        trees = self.n_estimators
+        at = np.repeat(np.arange(trees, dtype=np.int32) * self.nodes_, n)  # [trees x rows], flat
+        offset = np.tile(np.arange(n, dtype=np.int32) * d, trees)
+        flat = X.ravel()
+        for _ in range(self.depth_):  # np.take: ~2x faster than fancy indexing on 1-D arrays
+            right = np.take(flat, offset + np.take(self.feature_, at)) > np.take(self.threshold_nodes_, at)
+            at = np.take(self.child_, 2 * at + right)
+        at = at.reshape(trees, n)
+        return 2.0 ** (-self.extra_[at].mean(axis=0) / self.scale_)
 
 
 class LOF(SklearnDetector):

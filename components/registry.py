@@ -50,13 +50,15 @@ DEFECTS: dict[str, Defect] = {**{d.name: d for d in defects.THICK}, **{n: d for 
 #: name -> a class, or "module:Class" for an optional package's (imported when used)
 DETECTORS: dict[str, type | str] = {
     "iforest": detectors.IForest, "lof": detectors.LOF, "ocsvm": detectors.OCSVM,
+    "batch_iforest": detectors.BatchIForest,  # the sensitivity proxy's stand-in for iforest (proxy.surrogates)
     # PyOD, with pip install -e ".[pyod]"
     "ecod": "pyod.models.ecod:ECOD", "copod": "pyod.models.copod:COPOD", "hbos": "pyod.models.hbos:HBOS",
     "knn": "pyod.models.knn:KNN", "pca": "pyod.models.pca:PCA", "deepsvdd": detectors.DeepSVDD,
 }
 #: how a detector's rows are named in the tables ("RS-iForest"); a detector not listed: its class name
 DETECTOR_LABELS = {"iforest": "iForest", "lof": "LOF", "ocsvm": "OCSVM", "ecod": "ECOD", "copod": "COPOD",
-                   "hbos": "HBOS", "knn": "KNN", "pca": "PCA", "deepsvdd": "DeepSVDD"}
+                   "hbos": "HBOS", "knn": "KNN", "pca": "PCA", "deepsvdd": "DeepSVDD",
+                   "batch_iforest": "BatchIForest"}
 #: sequence models of encoders and decoders
 ENCODERS: dict[str, type] = {"lstm": encoders.LSTMSeq, "gru": encoders.GRUSeq, "mlp": encoders.MLPSeq,
                              "transformer": encoders.TransformerSeq}
@@ -290,6 +292,21 @@ def make_fleet(env, **kwargs) -> fleets.FleetEnv:
     settings = {k: v for k, v in env.items() if k in _FLEET_KEYS and k not in ("defect", "systems")}
     return fleets.make_fleet(the_body, defect=defect(env.get("defect"), the_body.name), **settings)
 
+
+def make_proxy(cfg, seed: int, fresh: int = 0, surrogates: bool = True):
+    """InterSAD-T's search objective from a recipe config's ``env``, ``proxy`` and ``test.feature``:
+    a ``SensitivityProxy`` of the nominal body under the test protocol's physics and noise, seeded
+    ``proxy.seed_offset + seed + 1_000_000 * fresh`` (``fresh`` > 0: a validator, drawn apart from
+    every seed's search proxy). ``surrogates=False``: fit ``proxy.detectors`` themselves."""
+    from intersad.sensitivity import KINDS, PerturbationRanges, SensitivityProxy
+
+    p = cfg.proxy
+    ranges = PerturbationRanges(**{k: (None if p[k] is None else tuple(p[k])) for k in KINDS})
+    protocol = {k: cfg.env[k] for k in ("obs_noise", "control_timestep", "reset", "mass", "horizon", "backend")}
+    stand_ins = {k: build("detector", v) for k, v in p.surrogates.items()} if surrogates else {}
+    return SensitivityProxy(body(cfg.env.body), ranges=ranges, num_normal=p.num_normal, per_group=p.per_group,
+                            draws=p.draws, detectors=detectors(p.detectors), surrogates=stand_ins,
+                            feature=cfg.test.feature, seed=p.seed_offset + seed + 1_000_000 * fresh, **protocol)
 
 
 def make_systems(env, *, num_systems: int, anomaly_ratio: float, seed: int, strength: float | None = None,

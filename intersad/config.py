@@ -110,12 +110,6 @@ def interval(v):
         return "must be [low, high], two positive numbers with low <= high"
 
 
-def n_jobs(v):
-    """joblib's ``n_jobs``: a nonzero int (1: in the run's own process; -1: every CPU)."""
-    if not _is_int(v) or v == 0:
-        return "must be a nonzero int (joblib's n_jobs: 1 in this process, -1 every CPU)"
-
-
 def seeds(v):
     """``train.seeds``: a count >= 1 or a non-empty list of distinct ints."""
     if _is_int(v):

@@ -8,7 +8,7 @@ needs both classes present and raises otherwise. Summaries use the population st
 from __future__ import annotations
 
 import numpy as np
-from sklearn.metrics import average_precision_score, roc_auc_score
+from sklearn.metrics import average_precision_score
 
 
 def _check(labels, scores) -> tuple[np.ndarray, np.ndarray]:
@@ -25,8 +25,20 @@ def _check(labels, scores) -> tuple[np.ndarray, np.ndarray]:
 
 
 def roc_auc(labels, scores) -> float:
+    """The probability that an anomaly outscores a normal system, ties counting half (the Mann-Whitney
+    statistic over midranks: what ``sklearn.metrics.roc_auc_score`` computes, without its ~2 ms of
+    input validation, which a probe search pays hundreds of times)."""
     labels, scores = _check(labels, scores)
-    return float(roc_auc_score(labels, scores))
+    order = np.argsort(scores, kind="stable")
+    ranked = scores[order]
+    # midranks: each run of tied scores gets the mean of the ranks it spans
+    starts = np.flatnonzero(np.r_[True, ranked[1:] != ranked[:-1]])
+    ends = np.r_[starts[1:], ranked.size]
+    ranks = np.empty(ranked.size)
+    ranks[order] = np.repeat((starts + ends + 1) / 2.0, ends - starts)
+    positives = int(labels.sum())
+    negatives = labels.size - positives
+    return float((ranks[labels].sum() - positives * (positives + 1) / 2.0) / (positives * negatives))
 
 
 def average_precision(labels, scores) -> float:

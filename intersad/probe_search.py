@@ -37,6 +37,7 @@ from intersad.checkpoint import atomic_save
 from intersad.config import ConfigError
 from intersad.probes import OpenLoopSequence
 from intersad.tracking import rewind
+from intersad.workers import ScorePool
 
 
 @dataclass
@@ -94,6 +95,8 @@ def search_probe(
     logger=None,
     name: str = "search",
     progress: bool = True,
+    pool: ScorePool | None = None,
+    position: int | None = None,
 ) -> SearchResult:
     """Search an open-loop probe maximising ``objective`` (e.g. a ``SensitivityProxy``).
 
@@ -108,7 +111,12 @@ def search_probe(
     (candidates, scores, random state); a finished search returns from it without scoring again.
     An objective with a ``best_detector(probe) -> (name, score)`` method (``SensitivityProxy``) also
     names the detector that reads the probe found best (``SearchResult.detector``).
+
+    ``pool``: where candidates are scored (``intersad.workers.ScorePool``: a generation's children,
+    and the finalists on each validator, side by side; default: in this process); the result does
+    not depend on it. ``position``: the progress bar's line, for searches run side by side.
     """
+    pool = ScorePool(1) if pool is None else pool
     shape = (int(horizon), int(action_dim))
     generator = torch.Generator().manual_seed(int(seed))
     candidates, scores, generation = torch.empty(0, *shape), torch.empty(0, dtype=torch.float64), -1
@@ -140,14 +148,13 @@ def search_probe(
                          "rng": generator.get_state(), "settings": settings}, path)
 
     total = schedule.initial + schedule.generations * schedule.population
-    bar = tqdm(total=total, initial=len(scores), desc=name, disable=not progress, dynamic_ncols=True)
+    bar = tqdm(total=total, initial=len(scores), desc=name, disable=not progress, dynamic_ncols=True,
+               position=position)
 
     def score_all(batch: torch.Tensor) -> torch.Tensor:
-        out = []
-        for actions in batch:
-            out.append(float(objective(OpenLoopSequence(actions))))
-            bar.update(1)
-            bar.set_postfix(best=f"{max(out + scores.tolist()):.4f}", refresh=False)
+        out = pool.score(objective, list(batch))
+        bar.update(len(out))
+        bar.set_postfix(best=f"{max(out + scores.tolist()):.4f}")
         return torch.tensor(out, dtype=torch.float64)
 
     try:
@@ -177,14 +184,15 @@ def search_probe(
                                         for g in range(1, generation + 1)]
     best, rs_best = int(scores.argmax()), int(initial.argmax())
     if validators and schedule.finalists:
-        best, rs_best, scores = _validate(candidates, scores, schedule, validators, progress, name)
+        best, rs_best, scores = _validate(candidates, scores, schedule, validators, progress, name, pool, position)
     probe = OpenLoopSequence(candidates[best])
     detector = objective.best_detector(probe)[0] if hasattr(objective, "best_detector") else None
     return SearchResult(probe, float(scores[best]), OpenLoopSequence(candidates[rs_best]), float(scores[rs_best]),
                         history, detector)
 
 
-def _validate(candidates, scores, schedule: SearchSchedule, validators, progress: bool, name: str):
+def _validate(candidates, scores, schedule: SearchSchedule, validators, progress: bool, name: str,
+              pool: ScorePool, position: int | None):
     """The finalists' mean scores over the objective and every validator: ``(best, rs_best, scores)``,
     ``scores`` holding those means for the finalists (the other candidates keep their own)."""
     k = schedule.finalists
@@ -192,14 +200,13 @@ def _validate(candidates, scores, schedule: SearchSchedule, validators, progress
     rs_order = scores[: schedule.initial].argsort(descending=True, stable=True)
     finalists = sorted({int(i) for i in order[:k]} | {int(i) for i in rs_order[:k]})
     means = scores.clone()
+    total = scores[finalists].clone()
     with tqdm(total=len(finalists) * len(validators), desc=f"{name} finalists", disable=not progress,
-              dynamic_ncols=True) as bar:
-        for i in finalists:
-            values = [float(scores[i])]
-            for validator in validators:
-                values.append(float(validator(OpenLoopSequence(candidates[i]))))
-                bar.update(1)
-            means[i] = sum(values) / len(values)
+              dynamic_ncols=True, position=position) as bar:
+        for validator in validators:
+            total += torch.tensor(pool.score(validator, list(candidates[finalists])), dtype=torch.float64)
+            bar.update(len(finalists))
+    means[finalists] = total / (1 + len(validators))
     best = max((int(i) for i in order[:k]), key=lambda i: (float(means[i]), -i))
     rs_best = max((int(i) for i in rs_order[:k]), key=lambda i: (float(means[i]), -i))
     return best, rs_best, means

@@ -11,6 +11,7 @@ import json
 import logging
 import os
 import re
+from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -22,7 +23,7 @@ from intersad import config, report
 from intersad.checkpoint import Checkpointer
 from intersad.config import ConfigError
 from intersad.probe_search import SearchResult, SearchSchedule, search_probe
-from intersad.tracking import make_logger, metric_path
+from intersad.tracking import ThreadSafeLogger, make_logger, metric_path
 from intersad.training import Member, TrainSchedule, train_population
 
 
@@ -68,7 +69,7 @@ RESUME_FREE = ("seed", "train.seeds", "train.population", "run_dir", "progress",
                "baselines.ddpg_detector",
                # the search's final pick is recomputed from its checkpointed candidates on every run
                "search.finalists", "proxy.validation",
-               "proxy.n_jobs")  # where the proxy's detector fits run, not what they give
+               "workers", "ray")  # where the search's candidates are scored, not what they score
 
 
 def _member_part(seed: int | None, candidate: int = 0) -> str:
@@ -220,20 +221,43 @@ class Run:
                              logger=self.logger, progress=self.progress)
 
     def search(self, name: str, *, objective, horizon: int, action_dim: int, seed: int | None = None,
-               validators=()) -> SearchResult:
+               validators=(), pool=None, position: int | None = None) -> SearchResult:
         """Search a probe for ``objective`` (``probe_search.search_probe`` with ``cfg.search``),
         resuming from this run directory; the probe found is also written as the method's
-        checkpoint, so ``recipes/score.py`` scores it like a trained policy."""
+        checkpoint, so ``recipes/score.py`` scores it like a trained policy. ``pool``: where its
+        candidates are scored (``intersad.workers.ScorePool``; default: in this process)."""
         checkpointer = self.checkpointer(name, seed)
         result = search_probe(
             objective, horizon, action_dim, schedule=SearchSchedule(**OmegaConf.to_container(self.cfg.search)),
             validators=validators, seed=self.cfg.seed if seed is None else seed,
             checkpoint=checkpointer.directory / "search.pt",
             logger=self.logger, name=metric_path(name, None if seed is None else f"seed{seed}"), progress=self.progress,
+            pool=pool, position=position,
         )
         checkpointer.save(iteration=len(result.history) - 1, modules={"policy": result.probe}, optimizers={}, done=True,
                           extra={"sensitivity": result.score, "history": result.history, "detector": result.detector})
         return result
+
+    def searches(self, name: str, objectives: dict[int, tuple], *, horizon: int, action_dim: int,
+                 pool) -> dict[int, SearchResult]:
+        """``search`` for every training seed, ``{seed: (objective, validators)}``, side by side: each
+        seed's search in a thread of its own, all of them scoring on ``pool``'s workers (a pool
+        that scores in this process runs them one after another). Each seed's result is what its
+        search alone gives."""
+        def one(position, seed):
+            objective, validators = objectives[seed]
+            return seed, self.search(name, objective=objective, horizon=horizon, action_dim=action_dim, seed=seed,
+                                     validators=validators, pool=pool, position=position)
+
+        if not pool.parallel or len(objectives) == 1:
+            return dict(one(None, seed) for seed in objectives)
+        logger = self.logger
+        self.logger = None if logger is None else ThreadSafeLogger(logger)  # the seeds log from their own threads
+        try:
+            with ThreadPoolExecutor(len(objectives)) as threads:
+                return dict(threads.map(one, range(len(objectives)), list(objectives)))
+        finally:
+            self.logger = logger
 
     def report(self, sections: list[tuple[dict, dict]], payload: dict, title: str, embed: tuple = ()) -> dict:
         """Write ``results.json``, print the tables, plot ROC curves and the first section's embedding.

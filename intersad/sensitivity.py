@@ -20,7 +20,6 @@ from dataclasses import dataclass
 
 import mujoco
 import numpy as np
-from joblib import Parallel, delayed
 
 from intersad.detectors import as_detector, fit_scores, seeded
 from intersad.evaluation import probe
@@ -96,29 +95,39 @@ class SensitivityProxy:
     own (by default 450 + 50: the test protocol's 10%). Scoring groups apart keeps an easy kind
     (joint damping is revealed by almost any probe) from drowning the others.
 
+    A proxy pickles as its arguments and rebuilds its fleet when unpickled (the same scores), so a
+    search can score candidates in worker processes (``intersad.workers.ScorePool``).
+
     Args:
         body: a ``Body``.
         detectors: ``{name: detector}``, the unfitted detectors the probe is scored with.
+        surrogates: ``{name: detector}`` fitted in place of ``detectors[name]`` on the proxy: a faster
+            detector of the same kind (``components.detectors.BatchIForest`` for ``IForest``, ~10x
+            faster). A fit is most of a score (cheetah: 8 groups' fits against a 0.12 s probe); the
+            choice made is still named by, and tested with, ``detectors[name]``.
         seed: draws the perturbations, their placement, initial states and noise.
-        n_jobs: processes the groups' detector fits run in (joblib's ``n_jobs``: 1 in this process,
-            -1 every CPU). A fit is most of a score (cheetah: 8 IsolationForest fits of ~0.12 s
-            against a 0.12 s probe), and each fit is seeded, so the scores are the same for any value.
         fleet_kwargs: ``FleetEnv`` settings; give the test protocol's (``obs_noise``,
             ``control_timestep``, ``reset``, ``mass``, ``horizon``) so the proxy asks about the probe
             the test will run.
     """
 
     def __init__(self, body, *, ranges: PerturbationRanges = PerturbationRanges(), num_normal: int = 450,
-                 per_group: int = 50, draws: int = 2, detectors: dict, feature: str = "state", seed: int = 0,
-                 n_jobs: int = 1, **fleet_kwargs):
+                 per_group: int = 50, draws: int = 2, detectors: dict, surrogates: dict | None = None,
+                 feature: str = "state", seed: int = 0, **fleet_kwargs):
+        self._arguments = dict(body=body, ranges=ranges, num_normal=num_normal, per_group=per_group, draws=draws,
+                               detectors=detectors, surrogates=surrogates, feature=feature, seed=seed, **fleet_kwargs)
         if num_normal < 1 or per_group < 1 or draws < 1:
             raise ValueError(f"SensitivityProxy needs num_normal, per_group and draws >= 1, "
                              f"got {num_normal}, {per_group}, {draws}")
-        if not isinstance(n_jobs, int) or isinstance(n_jobs, bool) or n_jobs == 0:
-            raise ValueError(f"SensitivityProxy: n_jobs must be a nonzero int (joblib's), got {n_jobs!r}")
         detectors = {name: as_detector(d) for name, d in dict(detectors).items()}
         if not detectors:
             raise ValueError("SensitivityProxy needs at least one detector (field 'detectors')")
+        surrogates = dict(surrogates or {})
+        unknown = sorted(set(surrogates) - set(detectors))
+        if unknown:
+            raise ValueError(f"SensitivityProxy: surrogates {unknown} stand in for no detector of {sorted(detectors)}")
+        # seeded once: a fit draws from its random_state afresh, so every call fits alike
+        fitted = {name: seeded(surrogates.get(name, d), seed) for name, d in detectors.items()}
         body = _as_body(body)
         targets = _targets(body.spec())
         kinds = [k for k in KINDS if getattr(ranges, k) and targets[k][2]]
@@ -136,20 +145,19 @@ class SensitivityProxy:
         order = rng.permutation(len(systems))  # no group sits in a block of probing slots
         self.fleet = FleetEnv(body, [systems[i] for i in order], seed=seed, **fleet_kwargs)
         self.group_of = np.asarray(group_of)[order]
-        self.detectors, self.feature, self.seed, self.n_jobs = detectors, feature, seed, n_jobs
+        self.detectors, self.fitted, self.feature, self.seed = detectors, fitted, feature, seed
         self._rows = [np.flatnonzero((self.group_of == -1) | (self.group_of == g)) for g in range(len(self.groups))]
+
+    def __reduce__(self):
+        return _rebuild, (self._arguments,)
 
     def scores(self, policy) -> dict[str, dict[str, float]]:
         """``{detector: {"kind/draw": ROC-AUC}}`` under ``policy`` (same initial states and noise every call)."""
         self.fleet.set_seed(self.seed)
         x = features(probe(self.fleet, policy), kind=self.feature)
-        fits = [(name, g) for name in self.detectors for g in range(len(self.groups))]
-        fitted = Parallel(n_jobs=self.n_jobs)(delayed(fit_scores)(seeded(self.detectors[name], self.seed),
-                                                                  x[self._rows[g]]) for name, g in fits)
-        out = {name: {} for name in self.detectors}
-        for (name, g), anomaly_scores in zip(fits, fitted):
-            out[name][self.groups[g]] = roc_auc(self.group_of[self._rows[g]] == g, anomaly_scores)
-        return out
+        return {name: {group: roc_auc(self.group_of[rows] == g, fit_scores(detector, x[rows]))
+                       for g, (group, rows) in enumerate(zip(self.groups, self._rows))}
+                for name, detector in self.fitted.items()}
 
     def best_detector(self, policy) -> tuple[str, float]:
         """The detector that reads ``policy``'s probe best, and its mean ROC-AUC over the groups."""
@@ -160,6 +168,10 @@ class SensitivityProxy:
     def __call__(self, policy) -> float:
         """The mean ROC-AUC over the groups under the best detector: higher = more revealing."""
         return self.best_detector(policy)[1]
+
+
+def _rebuild(arguments: dict) -> SensitivityProxy:
+    return SensitivityProxy(**arguments)
 
 
 class SignalToNoise:

@@ -7,6 +7,7 @@ never wait on the network. ``mode="online"`` is the user's explicit choice.
 from __future__ import annotations
 
 import os
+import threading
 import uuid
 from pathlib import Path
 
@@ -80,6 +81,24 @@ def _wandb_id(run_dir: Path) -> str:
     return path.read_text().strip()
 
 
+class ThreadSafeLogger:
+    """A logger whose calls from several threads (searches side by side) run one at a time."""
+
+    def __init__(self, logger):
+        self.logger, self._lock = logger, threading.Lock()
+
+    def __getattr__(self, name):
+        attr = getattr(self.logger, name)
+        if not callable(attr):
+            return attr
+
+        def locked(*args, **kwargs):
+            with self._lock:
+                return attr(*args, **kwargs)
+
+        return locked
+
+
 def rewind(logger, prefix: str, step: int) -> None:
     """Forget what ``logger`` holds under ``prefix`` after ``step``: a resumed run logs those steps again.
 
@@ -87,6 +106,8 @@ def rewind(logger, prefix: str, step: int) -> None:
     resumed wandb run continues the same run id (offline files are never edited): wandb keeps the
     steps it already has, which the resumed run reproduces, so there is nothing to cut.
     """
+    if isinstance(logger, ThreadSafeLogger):
+        logger = logger.logger
     if not isinstance(logger, CSVLogger):
         return
     root = Path(logger.experiment.log_dir) / "scalars" / prefix

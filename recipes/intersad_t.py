@@ -26,13 +26,13 @@ from intersad.config import (
     enough_test_anomalies,
     integer,
     interval,
-    n_jobs,
     number,
     numbers,
     one_line_errors,
     optional,
     recipe_rules,
     subset,
+    text,
     validate,
 )
 from intersad.ddpg import train_ddpg
@@ -42,7 +42,19 @@ from intersad.keys import OBS
 from intersad.losses import SEN_FORMS, ReconstructionLoss, SENLoss
 from intersad.replay import make_trajectory_buffer
 from intersad.run import ABLATIONS, Run, variants
-from intersad.sensitivity import KINDS, PerturbationRanges, SensitivityProxy
+from intersad.sensitivity import KINDS
+from intersad.workers import ScorePool
+
+
+def surrogates(value):
+    """``proxy.surrogates``: ``{proxy.detectors entry: detector}``, each a detector value."""
+    if not isinstance(value, (dict, DictConfig)):
+        return "must be a mapping {detector of proxy.detectors: the detector the proxy fits in its place}"
+    for key, detector in value.items():
+        problem = rule("detector")(detector)
+        if problem:
+            return f"{key}: {problem}"
+
 
 # What each config key may be; checked before anything is built (intersad/config.py).
 FEATURES = ("response", "state", "trajectory")  # no embedding: InterSAD-T's probe is open loop, without an encoder
@@ -56,7 +68,8 @@ RULES = {
     **SEARCH_RULES, "search.finalists": integer(min=0), "proxy.validation": integer(min=0),
     "proxy.num_normal": integer(min=2), "proxy.per_group": integer(min=1), "proxy.draws": integer(min=1),
     **{f"proxy.{kind}": optional(interval) for kind in KINDS},
-    "proxy.detectors": rule("detector", many=True), "proxy.seed_offset": integer(min=0), "proxy.n_jobs": n_jobs,
+    "proxy.detectors": rule("detector", many=True), "proxy.surrogates": surrogates, "proxy.seed_offset": integer(min=0),
+    "workers": optional(integer(min=1)), "ray.address": optional(text),
     "train.population": boolean, "sen.form": choice(*SEN_FORMS), "model.normalize_obs": boolean,
     "baselines.random": boolean, "baselines.paper_loop": boolean, "baselines.ddpg": boolean,
     "baselines.ablations": subset(*ABLATIONS), "baselines.ddpg_detector": rule("detector"),
@@ -64,6 +77,7 @@ RULES = {
     "baselines.ddpg_updates": integer(min=0), "baselines.ddpg_checkpoint_every": integer(min=1),
 }
 CHECKS = (enough_test_anomalies, batch_fits_fleet)
+
 
 
 @body_files  # body=path/to/robot.xml
@@ -102,31 +116,31 @@ def main(cfg: DictConfig) -> None:
     sizes = dict(obs_dim=obs_dim, action_dim=action_dim, hidden=cfg.model.hidden, embed_dim=cfg.model.embed_dim,
                  horizon=cfg.env.horizon)
 
-    # The sensitivity proxy InterSAD-T's probe search maximises: nominal bodies and randomly perturbed
-    # ones (never a test defect), probed under the test protocol's physics and noise.
     detector, feature = build("detector", cfg.test.detector), cfg.test.feature
     proxy_detectors = registry.detectors(cfg.proxy.detectors)
     random_detectors = registry.detectors(cfg.baselines.detectors, name=registry.label)
-    protocol = {k: cfg.env[k] for k in ("obs_noise", "control_timestep", "reset", "mass", "horizon", "backend")}
-    p = cfg.proxy
-    ranges = PerturbationRanges(**{k: (None if p[k] is None else tuple(p[k])) for k in KINDS})
+    unknown = sorted(set(cfg.proxy.surrogates) - set(proxy_detectors))
+    if unknown:
+        raise ConfigError(f"proxy.surrogates={OmegaConf.to_container(cfg.proxy.surrogates)}: {unknown} not in "
+                          f"proxy.detectors={list(proxy_detectors)}")
 
-    def proxy(seed, fresh=0):  # fresh > 0: a validator, drawn apart from every seed's search proxy
-        return SensitivityProxy(registry.body(cfg.env.body), ranges=ranges, num_normal=p.num_normal,
-                                per_group=p.per_group, draws=p.draws, detectors=proxy_detectors, feature=feature,
-                                seed=p.seed_offset + seed + 1_000_000 * fresh, n_jobs=p.n_jobs, **protocol)
+    # InterSAD-T: the open-loop probe, and the detector reading it, that best reveal perturbed bodies
+    # (label-free): the search maximises the sensitivity proxy, nominal bodies and randomly perturbed
+    # ones (never a test defect) probed under the test protocol's physics and noise. RS-selected: the
+    # best of the search's initial random sequences (both picked among finalists re-scored on fresh
+    # proxies, proxy.validation). Every seed's search side by side, their candidates scored by
+    # `workers` processes (or on the Ray cluster at ray.address).
+    fresh = range(1, 1 + (cfg.proxy.validation if cfg.search.finalists else 0))
+    proxies = {seed: (registry.make_proxy(cfg, seed), [registry.make_proxy(cfg, seed, v) for v in fresh])
+               for seed in run.seeds}
+    with ScorePool(cfg.workers, address=cfg.ray.address) as pool:
+        searches = run.searches("InterSAD-T", proxies, horizon=cfg.env.horizon, action_dim=action_dim, pool=pool)
 
     # Every trained method once per training seed; each seed's results are its own, the table pools them.
     methods = []
     for seed in run.seeds:
         torch.manual_seed(seed)  # what is built below draws from this seed's stream, as in a run of it alone
-        # InterSAD-T: the open-loop probe, and the detector reading it, that best reveal perturbed
-        # bodies (label-free); RS-selected: the best of the search's initial random sequences (both
-        # picked among finalists re-scored on fresh proxies, proxy.validation).
-        sensitivity = proxy(seed)
-        validators = [proxy(seed, v + 1) for v in range(p.validation if cfg.search.finalists else 0)]
-        found = run.search("InterSAD-T", seed=seed, objective=sensitivity, horizon=cfg.env.horizon,
-                           action_dim=action_dim, validators=validators)
+        found, sensitivity = searches[seed], proxies[seed][0]
         methods.append(Method("InterSAD-T", found.probe, proxy_detectors[found.detector], feature, seed=seed))
         if cfg.baselines.random:
             best = sensitivity.best_detector(found.rs_selected)[0]

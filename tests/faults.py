@@ -5,7 +5,9 @@
 The N-th time the process reaches POINT, it dies:
 
 - ``step``: right after an optimiser step (training of the paper loop, its ablations and DDPG);
-- ``objective``: as the probe search starts scoring a candidate;
+- ``objective``: as the probe search hands a batch of candidates to be scored (``ScorePool.score``);
+- ``submit``: right after a candidate is handed to a worker process (``workers`` > 1): the workers
+  are starting up or scoring;
 - ``probe``: as the evaluation starts probing a test fleet;
 - ``replace``: just before a file is renamed into place (a checkpoint, a search state, a
   ``config.json``): everything of that write is on disk except the rename;
@@ -32,10 +34,11 @@ def _on_call(owner, name: str, n: int, after: bool = False) -> None:
 
     def wrapper(*args, **kwargs):
         calls[0] += 1
-        if calls[0] == n and not after:
+        call = calls[0]  # this call's number, whatever other threads count meanwhile
+        if call == n and not after:
             _die()
         out = original(*args, **kwargs)
-        if calls[0] == n:
+        if call == n:
             _die()
         return out
 
@@ -71,9 +74,13 @@ def install(point: str, n: int) -> None:
 
         _on_call(torch.optim.Adam, "step", n, after=True)
     elif point == "objective":
-        from intersad.sensitivity import SensitivityProxy
+        from intersad.workers import ScorePool
 
-        _on_call(SensitivityProxy, "__call__", n)
+        _on_call(ScorePool, "score", n)
+    elif point == "submit":
+        from concurrent.futures import ProcessPoolExecutor
+
+        _on_call(ProcessPoolExecutor, "submit", n, after=True)
     elif point == "probe":
         import intersad.evaluation
 

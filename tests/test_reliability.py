@@ -5,6 +5,8 @@ import json
 import os
 import subprocess
 import sys
+import time
+import uuid
 from pathlib import Path
 
 import hypothesis.strategies as st
@@ -37,7 +39,7 @@ KILLS = {
                         ("step", 30), ("step", 40), ("step", 15), ("probe", 2)],
     # step#27 and step#12: the paper loop killed at iteration ~16, after the buffer wrapped over slots
     # its checkpoint at 10 still holds (from scratch: 5 warm-up iterations of 1 step, then 2 per iteration)
-    "wrapping replay": [("objective", 5), ("save", 1), ("step", 27), ("step", 12), ("replace", 2), ("step", 40),
+    "wrapping replay": [("objective", 3), ("save", 1), ("step", 27), ("step", 12), ("replace", 2), ("step", 40),
                         ("step", 5), ("probe", 5), ("probe", 1)],
 }
 
@@ -65,7 +67,8 @@ BAD = [
     ("intersad_t", "train.anomaly_ratio=1.0", "train.anomaly_ratio=1.0: must be a finite number >= 0 and < 1"),
     ("intersad_t", "test.anomaly_ratio=1.5", "test.anomaly_ratio=1.5: must be a finite number > 0 and < 1"),
     ("intersad_t", "test.repeats=0", "test.repeats=0: must be an int >= 1"),
-    ("intersad_t", "proxy.n_jobs=0", "proxy.n_jobs=0: must be a nonzero int (joblib's n_jobs"),
+    ("intersad_t", "workers=0", "workers=0: must be an int >= 1"),
+    ("intersad_t", "proxy.surrogates={lof:batch_iforest}", "proxy.surrogates={'lof': 'batch_iforest'}: ['lof'] not in"),
     ("intersad_t", "test.num_systems=0", "test.num_systems=0: must be an int >= 2"),
     ("intersad_t", "test.num_systems=5", "test.num_systems=5 with test.anomaly_ratio=0.1: 0 anomalous systems"),
     ("intersad_t", "test.detector=bogus", "test.detector=bogus: unknown detector 'bogus'; short names: ['copod'"),
@@ -125,12 +128,12 @@ def test_the_shipped_configs_pass_validation(recipe):
         validate(_compose(recipe, [f"preset={preset}"]), module.RULES, module.CHECKS)
 
 
-def _run(recipe, *args, faults=None):
+def _run(recipe, *args, faults=None, env=ENV):
     cmd = [sys.executable, str(ROOT / "recipes" / f"{recipe}.py"), *args]
     if faults is not None:
         cmd = [sys.executable, str(ROOT / "tests" / "faults.py"), *faults, str(ROOT / "recipes" / f"{recipe}.py"),
                *args]
-    return subprocess.Popen(cmd, cwd=ROOT, env=ENV, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
+    return subprocess.Popen(cmd, cwd=ROOT, env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
 
 
 def _one_line_error(proc, run_dir):
@@ -231,6 +234,46 @@ def test_a_run_killed_at_any_instant_resumes_to_the_same_results(tmp_path, finis
     assert len(killed) == len(KILLS[name]), killed  # every point was reached, and the process died there
     assert _results(tmp_path) == _results(reference)
     assert _logs(tmp_path) == _logs(reference)
+
+
+def _processes_tagged(tag: str) -> list[int]:
+    """The processes whose environment holds ``tag`` (a run and everything it started inherit it)."""
+    found = []
+    for entry in Path("/proc").iterdir():
+        try:
+            if entry.name.isdigit() and tag.encode() in (entry / "environ").read_bytes():
+                found.append(int(entry.name))
+        except OSError:  # gone, or not ours to read
+            pass
+    return found
+
+
+# two seeds searched side by side on two worker processes; killed as the workers start up, mid-score,
+# and as the search hands the finalists to its validators
+PARALLEL_RUN = ["preset=smoke", "workers=2", "train.seeds=2", "baselines.paper_loop=false", "baselines.ddpg=false",
+                "test.repeats=1"]
+PARALLEL_KILLS = [("submit", 1), ("submit", 11), ("objective", 5)]
+
+
+@pytest.mark.crash
+def test_a_run_killed_while_its_workers_score_leaves_no_process_behind_and_resumes_to_the_same_results(tmp_path):
+    reference = _run("intersad_t", *PARALLEL_RUN, "workers=1", f"run_dir={tmp_path / 'serial'}")
+    for point, n in PARALLEL_KILLS:
+        tag = f"INTERSAD_CRASH_TAG={uuid.uuid4().hex}"
+        proc = _run("intersad_t", *PARALLEL_RUN, f"run_dir={tmp_path / 'killed'}", faults=[point, str(n)],
+                    env={**ENV, tag.split("=")[0]: tag.split("=")[1]})
+        _, err = proc.communicate(timeout=300)
+        assert proc.returncode == -9, f"{point}#{n} not reached: {err[-3000:]}"
+        deadline = time.monotonic() + 5  # a worker notices its run is gone within 0.1 s
+        while _processes_tagged(tag) and time.monotonic() < deadline:
+            time.sleep(0.1)
+        assert not _processes_tagged(tag), f"{point}#{n}: processes left behind {_processes_tagged(tag)}"
+    for proc in (_run("intersad_t", *PARALLEL_RUN, f"run_dir={tmp_path / 'killed'}"), reference):
+        _, err = proc.communicate(timeout=300)
+        assert proc.returncode == 0, err[-3000:]
+    ours, theirs = _results(tmp_path / "killed"), _results(tmp_path / "serial")
+    assert ours.pop("config").pop("workers") == 2 and theirs.pop("config").pop("workers") == 1
+    assert ours == theirs  # serial, or parallel and killed three times: the same tables
 
 
 @pytest.mark.crash

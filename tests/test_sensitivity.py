@@ -1,6 +1,7 @@
 """The sensitivity proxy: its perturbations touch what they say, its score measures what it says."""
 
 import json
+import pickle
 import subprocess
 import sys
 from pathlib import Path
@@ -11,7 +12,7 @@ import pytest
 
 from benchmarks.calibrate_proxy import widened, width_at
 from components.bodies import CHEETAH
-from components.detectors import LOF, IForest
+from components.detectors import LOF, BatchIForest, IForest
 from intersad.probes import SharedRandomSequence
 from intersad.sensitivity import PerturbationRanges, SensitivityProxy, random_perturbation
 
@@ -67,10 +68,20 @@ def test_proxy_picks_the_detector_that_reads_the_probe_best():
     means = {d: np.mean(list(s.values())) for d, s in scores.items()}
     name, value = proxy.best_detector(probe)
     assert set(scores) == {"iforest", "lof"} and value == max(means.values()) == proxy(probe) and means[name] == value
-    # the fits in two worker processes: every score the same, to the bit
-    parallel = SensitivityProxy(CHEETAH, num_normal=150, per_group=15, obs_noise=0.02, seed=2, n_jobs=2,
-                                detectors={"iforest": IForest(), "lof": LOF()})
-    assert parallel.scores(probe) == scores
+    # pickled (as a worker process receives it), it rebuilds the same fleet: every score the same, to the bit
+    assert pickle.loads(pickle.dumps(proxy)).scores(probe) == scores
+
+
+def test_a_surrogate_is_fitted_in_its_detectors_place_and_the_choice_keeps_the_detectors_name():
+    probe = SharedRandomSequence(10, 6, seed=1)
+    kw = dict(num_normal=150, per_group=15, obs_noise=0.02, seed=2)
+    plain = SensitivityProxy(CHEETAH, detectors={"iforest": IForest()}, **kw)
+    fast = SensitivityProxy(CHEETAH, detectors={"iforest": IForest()}, surrogates={"iforest": BatchIForest()}, **kw)
+    assert fast.best_detector(probe)[0] == "iforest" and fast.scores(probe) != plain.scores(probe)
+    batch = SensitivityProxy(CHEETAH, detectors={"iforest": BatchIForest()}, **kw)
+    assert fast.scores(probe) == batch.scores(probe)  # exactly what the surrogate itself scores
+    with pytest.raises(ValueError, match=r"surrogates \['lof'\] stand in for no detector"):
+        SensitivityProxy(CHEETAH, detectors={"iforest": IForest()}, surrogates={"lof": LOF()}, **kw)
 
 
 def test_proxy_refuses_an_empty_fleet_or_no_kind():
@@ -83,8 +94,6 @@ def test_proxy_refuses_an_empty_fleet_or_no_kind():
         SensitivityProxy(CHEETAH, ranges=PerturbationRanges(**OFF), detectors=one)
     with pytest.raises(ValueError, match="detectors"):
         SensitivityProxy(CHEETAH, detectors={})
-    with pytest.raises(ValueError, match="n_jobs must be a nonzero int"):
-        SensitivityProxy(CHEETAH, detectors=one, n_jobs=0)
     with pytest.raises(TypeError, match="detector contract"):
         SensitivityProxy(CHEETAH, num_normal=5, per_group=1, detectors={"iforest": IForest(), "bogus": object()})
     with pytest.raises(ValueError, match="PerturbationRanges.gear"):

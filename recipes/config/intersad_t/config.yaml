@@ -58,7 +58,13 @@ proxy:               # the search's label-free objective (intersad/sensitivity.p
   detectors: [iforest]  # InterSAD-T's detector: the one of these that reads its probe best on the proxy
   seed_offset: 100000  # proxy seed = seed_offset + training seed (apart from training and test fleets)
   validation: 2        # fresh proxies the finalists are re-scored on (proxy seed + 1000000 v, v = 1, 2...)
-  n_jobs: 1            # processes of its detector fits (joblib: -1 every CPU, 1 this one); scores do not depend on it
+  surrogates: {iforest: batch_iforest}  # the detector fitted on the proxy in place of each of proxy.detectors:
+                       # the same isolation forest in vectorised numpy, ~10x faster ({}: the detectors themselves)
+
+workers: null          # processes scoring the search's candidates side by side (null: one per CPU; 1: in this
+                       # process); a killed run leaves none behind, and the scores do not depend on it
+ray:
+  address: null        # score them as Ray tasks instead: a cluster's address, auto (the running one) or local
 
 policy:              # the paper loop's (and DDPG's) policy: a short name and its arguments, or _target_
   name: mlp            # components/registry.py POLICIES
@@ -95,7 +101,7 @@ baselines:
   random: true         # RS-<detector> for each of baselines.detectors (shared and per-system random probing), RS-selected
   detectors: [iforest, lof, ocsvm]  # the random-probing baselines' detectors
   paper_loop: true     # InterSAD-T (paper loop): the paper's SEN training, and its ablations
-  ablations: [sen, erm]  # the paper loop w/o SEN and w/o ERM too ([] for none)
+  ablations: []        # [sen, erm]: the paper loop w/o SEN and w/o ERM too (RQ3; recipes/figures.py figure=rq3)
   ddpg: true
   ddpg_detector: iforest
   ddpg_iterations: 60  # B*T frames each

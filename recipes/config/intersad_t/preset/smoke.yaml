@@ -28,3 +28,4 @@ proxy:
   per_group: 10
   draws: 1
   validation: 1
+workers: 1             # in this process: worker start-up (importing torch) would outlast the search
