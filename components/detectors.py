@@ -109,20 +109,32 @@ class BatchIForest(Detector):
         # a leaf's path: its depth, plus c(its rows) for the rows it did not isolate
         self.extra_ = _average_path(np.arange(psi + 1))[size] + np.tile(np.floor(np.log2(np.arange(nodes) + 1)), trees)
         self.scale_ = float(_average_path(psi))
-        return self._score(X)
+        # the fleet's own scores: a sampled row's leaf is known from the growth; the rest walk the trees
+        leaf = np.zeros((trees, n), dtype=np.int32)
+        leaf[tree, rows // d] = at
+        unseen = np.ones((trees, n), dtype=bool)
+        unseen[tree, rows // d] = False
+        t, i = np.nonzero(unseen)
+        leaf[t, i] = self._walk(X, (t * nodes).astype(np.int32), (i * d).astype(np.int32))
+        return self._from_leaves(leaf)
 
     def _score(self, X):
-        """2 ** (-mean path / c(psi)): each row walks every tree at once, one level per step."""
         n, d = X.shape
-        trees = self.n_estimators
-        at = np.repeat(np.arange(trees, dtype=np.int32) * self.nodes_, n)  # [trees x rows], flat
-        offset = np.tile(np.arange(n, dtype=np.int32) * d, trees)
+        start = np.repeat(np.arange(self.n_estimators, dtype=np.int32) * self.nodes_, n)  # [trees x rows], flat
+        offset = np.tile(np.arange(n, dtype=np.int32) * d, self.n_estimators)
+        return self._from_leaves(self._walk(X, start, offset).reshape(self.n_estimators, n))
+
+    def _walk(self, X, at, offset):
+        """The leaf each (tree, row) pair ends in, from its root ``at`` and its row's offset in ``X``."""
         flat = X.ravel()
         for _ in range(self.depth_):  # np.take: ~2x faster than fancy indexing on 1-D arrays
             right = np.take(flat, offset + np.take(self.feature_, at)) > np.take(self.threshold_nodes_, at)
             at = np.take(self.child_, 2 * at + right)
-        at = at.reshape(trees, n)
-        return 2.0 ** (-self.extra_[at].mean(axis=0) / self.scale_)
+        return at
+
+    def _from_leaves(self, leaf):
+        """2 ** (-mean path / c(psi)) from each row's leaf in every tree, ``[trees, rows]``."""
+        return 2.0 ** (-self.extra_[leaf].mean(axis=0) / self.scale_)
 
 
 class LOF(SklearnDetector):

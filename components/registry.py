@@ -297,15 +297,17 @@ def make_proxy(cfg, seed: int, fresh: int = 0, surrogates: bool = True):
     """InterSAD-T's search objective from a recipe config's ``env``, ``proxy`` and ``test.feature``:
     a ``SensitivityProxy`` of the nominal body under the test protocol's physics and noise, seeded
     ``proxy.seed_offset + seed + 1_000_000 * fresh`` (``fresh`` > 0: a validator, drawn apart from
-    every seed's search proxy). ``surrogates=False``: fit ``proxy.detectors`` themselves."""
+    every seed's search proxy). ``proxy.surrogates`` stand in for those of ``proxy.detectors`` they name;
+    ``surrogates=False``: fit ``proxy.detectors`` themselves."""
     from intersad.sensitivity import KINDS, PerturbationRanges, SensitivityProxy
 
     p = cfg.proxy
     ranges = PerturbationRanges(**{k: (None if p[k] is None else tuple(p[k])) for k in KINDS})
     protocol = {k: cfg.env[k] for k in ("obs_noise", "control_timestep", "reset", "mass", "horizon", "backend")}
-    stand_ins = {k: build("detector", v) for k, v in p.surrogates.items()} if surrogates else {}
+    fitted = detectors(p.detectors)
+    stand_ins = {k: build("detector", v) for k, v in p.surrogates.items() if k in fitted} if surrogates else {}
     return SensitivityProxy(body(cfg.env.body), ranges=ranges, num_normal=p.num_normal, per_group=p.per_group,
-                            draws=p.draws, detectors=detectors(p.detectors), surrogates=stand_ins,
+                            draws=p.draws, detectors=fitted, surrogates=stand_ins,
                             feature=cfg.test.feature, seed=p.seed_offset + seed + 1_000_000 * fresh, **protocol)
 
 

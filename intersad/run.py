@@ -253,10 +253,14 @@ class Run:
             return dict(one(None, seed) for seed in objectives)
         logger = self.logger
         self.logger = None if logger is None else ThreadSafeLogger(logger)  # the seeds log from their own threads
+        threads = ThreadPoolExecutor(len(objectives))
         try:
-            with ThreadPoolExecutor(len(objectives)) as threads:
-                return dict(threads.map(one, range(len(objectives)), list(objectives)))
+            return dict(threads.map(one, range(len(objectives)), list(objectives)))
+        except BaseException:  # Ctrl-C or a seed's error: the other searches stop at their next score
+            pool.close()
+            raise
         finally:
+            threads.shutdown(wait=True)
             self.logger = logger
 
     def report(self, sections: list[tuple[dict, dict]], payload: dict, title: str, embed: tuple = ()) -> dict:

@@ -72,9 +72,10 @@ class ScorePool:
         cpus = sorted(os.sched_getaffinity(0))
         workers = len(cpus) if workers is None else workers
         if not isinstance(workers, int) or isinstance(workers, bool) or workers < 1:
-            raise ValueError(f"search.workers={workers!r} must be an int >= 1 (or null: one per CPU)")
+            raise ValueError(f"workers={workers!r} must be an int >= 1 (or null: one per CPU)")
         self.workers, self.address, self._cpus = workers, address, cpus
         self._executor = self._ray = None
+        self._closed = False
         self._blobs: dict[int, tuple[Callable, str, object]] = {}  # id(objective) -> (objective, token, payload)
         self._lock = threading.Lock()  # searches of several seeds share one pool from their threads
 
@@ -90,7 +91,7 @@ class ScorePool:
                     blob = cloudpickle.dumps(objective)
                 except Exception as e:
                     raise TypeError(f"objective {objective!r} cannot be sent to worker processes ({e}); "
-                                    f"make it picklable or score in this process (search.workers=1)") from e
+                                    f"make it picklable or score in this process (workers=1)") from e
                 token = hashlib.sha1(blob).hexdigest()
                 if self.address is not None:
                     blob = self._ray_remote()[0].put(blob)  # once into the object store, not once a task
@@ -112,6 +113,8 @@ class ScorePool:
 
     def _pool(self) -> ProcessPoolExecutor:
         with self._lock:
+            if self._closed:  # closed by another thread meanwhile: start nothing new
+                raise RuntimeError("ScorePool.score: the pool is closed")
             if self._executor is None:
                 context = multiprocessing.get_context("spawn")  # never fork a process with MuJoCo and torch threads
                 self._executor = ProcessPoolExecutor(self.workers, mp_context=context, initializer=_start_worker,
@@ -120,6 +123,8 @@ class ScorePool:
 
     def score(self, objective: Callable[[OpenLoopSequence], float], batch: Sequence[torch.Tensor]) -> list[float]:
         """``[objective(OpenLoopSequence(actions)) for actions in batch]``, computed where this pool scores."""
+        if self._closed:
+            raise RuntimeError("ScorePool.score: the pool is closed")
         if not self.parallel:
             return [float(objective(OpenLoopSequence(actions))) for actions in batch]
         token, payload = self._payload(objective)
@@ -130,6 +135,8 @@ class ScorePool:
         return [f.result() for f in [pool.submit(_score, token, payload, a) for a in batch]]
 
     def close(self) -> None:
+        """Stop scoring: pending candidates are dropped, running ones finish, the workers exit."""
+        self._closed = True
         if self._executor is not None:
             self._executor.shutdown(wait=True, cancel_futures=True)
             self._executor = None

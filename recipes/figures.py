@@ -77,10 +77,9 @@ def strength_defects(body: str, cfg) -> dict[str, list[tuple[float, str]]]:
 def tasks_of(cfg) -> list[tuple[str, list[str]]]:
     """The figure's recipe runs: (name, overrides)."""
     fast = ["baselines.ddpg=false", "baselines.paper_loop=false"]
-    if cfg.figure in ("rq2", "rq3"):  # one training of the paper loop (RQ3: and its ablations), snapshots on the way
-        ablations = "[sen,erm]" if cfg.figure == "rq3" else "[]"
+    if cfg.figure in ("rq2", "rq3"):  # one training of the paper loop and its ablations, snapshots on the way
         return [("train", [f"train.snapshot_every={cfg.snapshots.every}", "baselines.random=false",
-                           "baselines.ddpg=false", f"baselines.ablations={ablations}"])]
+                           "baselines.ddpg=false", "baselines.ablations=[sen,erm]"])]
     if cfg.figure == "rq4":  # one training, every noise level at test; the paper loop's embedding scored too
         return [("noise", [f"test.obs_noise={_list(cfg.rq4.obs_noise)}", "test.embedding=true", "baselines.ddpg=false",
                            "baselines.ablations=[]"])]

@@ -47,11 +47,13 @@ from intersad.workers import ScorePool
 
 
 def surrogates(value):
-    """``proxy.surrogates``: ``{proxy.detectors entry: detector}``, each a detector value."""
+    """``proxy.surrogates``: ``{detector's short name: the detector the proxy fits in its place}``
+    (an entry applies where its detector is in ``proxy.detectors``)."""
     if not isinstance(value, (dict, DictConfig)):
-        return "must be a mapping {detector of proxy.detectors: the detector the proxy fits in its place}"
+        return "must be a mapping {detector's short name: the detector the proxy fits in its place}"
     for key, detector in value.items():
-        problem = rule("detector")(detector)
+        problem = None if key in registry.DETECTORS else f"unknown detector {key!r}"
+        problem = problem or rule("detector")(detector)
         if problem:
             return f"{key}: {problem}"
 
@@ -119,10 +121,6 @@ def main(cfg: DictConfig) -> None:
     detector, feature = build("detector", cfg.test.detector), cfg.test.feature
     proxy_detectors = registry.detectors(cfg.proxy.detectors)
     random_detectors = registry.detectors(cfg.baselines.detectors, name=registry.label)
-    unknown = sorted(set(cfg.proxy.surrogates) - set(proxy_detectors))
-    if unknown:
-        raise ConfigError(f"proxy.surrogates={OmegaConf.to_container(cfg.proxy.surrogates)}: {unknown} not in "
-                          f"proxy.detectors={list(proxy_detectors)}")
 
     # InterSAD-T: the open-loop probe, and the detector reading it, that best reveal perturbed bodies
     # (label-free): the search maximises the sensitivity proxy, nominal bodies and randomly perturbed

@@ -39,3 +39,22 @@ def test_the_training_speed_benchmark_prints_its_json_last():
         assert set(r["floor_ms"]) == {"collect", "model", "sen", "sen_forward"}
     bad = subprocess.run([*run[:-6], "--skip", "5"], cwd=ROOT, capture_output=True, text=True)
     assert bad.returncode == 2 and "--skip=5 must be a multiple of train.log_every=10" in bad.stderr
+
+
+def test_the_search_benchmark_prints_its_json_last():
+    """benchmarks/search_step.py at a tiny size: both candidate times, their ratio, the rank
+    correlations and a search's wall time; fewer than 3 sequences refused."""
+    small = ["proxy.num_normal=40", "proxy.per_group=8", "proxy.draws=1", "proxy.validation=1", "search.initial=3",
+             "search.generations=1", "search.population=2", "search.elites=1", "search.finalists=1", "workers=1"]
+    out = subprocess.run([sys.executable, "benchmarks/search_step.py", "--sequences", "3", *small],
+                         cwd=ROOT, capture_output=True, text=True, check=True)
+    result = json.loads(out.stdout.strip().splitlines()[-1])
+    assert result["body"] == "cheetah" and result["sequences"] == 3 and result["workers"] == 1
+    assert set(result["candidate_s"]) == {"sklearn", "fast"} and min(result["candidate_s"].values()) > 0
+    assert result["speedup"] == pytest.approx(result["candidate_s"]["sklearn"] / result["candidate_s"]["fast"],
+                                              rel=0.01)
+    assert -1 <= result["rank_correlation"] <= 1 and -1 <= result["rank_correlation_reseeded"] <= 1
+    assert result["regret"] >= 0 and result["search_s"] > 0
+    bad = subprocess.run([sys.executable, "benchmarks/search_step.py", "--sequences", "2"], cwd=ROOT,
+                         capture_output=True, text=True)
+    assert bad.returncode == 2 and "--sequences 2" in bad.stderr

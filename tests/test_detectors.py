@@ -10,7 +10,7 @@ from sklearn.neighbors import LocalOutlierFactor
 from tensordict import TensorDict
 
 from components import registry
-from components.detectors import LOF, OCSVM, IForest
+from components.detectors import LOF, OCSVM, BatchIForest, IForest
 from components.encoders import LSTMSeq, make_encoder
 from components.registry import DETECTORS, build
 from intersad import keys
@@ -26,7 +26,7 @@ def planted(n=60, dim=5, seed=0):
     return X
 
 
-SHIPPED = ("iforest", "lof", "ocsvm")  # the rest of DETECTORS is PyOD's (the [pyod] extra)
+SHIPPED = ("iforest", "lof", "ocsvm", "batch_iforest")  # the rest of DETECTORS is PyOD's (the [pyod] extra)
 
 
 @pytest.mark.parametrize("name", sorted(DETECTORS))
@@ -191,3 +191,55 @@ def test_precision_at_n_accepts_1_to_all_systems():
     for n in (0, len(labels) + 1):
         with pytest.raises(ValueError, match=rf"n={n} must be in \[1, 6\]"):
             precision_at_n(labels, scores, n=n)
+
+
+# ------------------------------------------------------------------------------ BatchIForest
+def test_batch_iforest_is_scikit_learns_isolation_forest_in_expectation():
+    """With many trees both converge to the same expected path length per row: the same algorithm."""
+    rng = np.random.default_rng(0)
+    X = np.vstack([rng.normal(size=(450, 20)), rng.normal(size=(50, 20)) * 1.6])  # a scattered group
+    ours = fit_scores(BatchIForest(n_estimators=2000, random_state=0), X)
+    theirs = -IsolationForest(n_estimators=2000, random_state=0).fit(X).score_samples(X)
+    from scipy.stats import spearmanr
+
+    assert spearmanr(ours, theirs)[0] > 0.97
+    assert abs(ours.mean() - theirs.mean()) < 0.005  # the same score scale (2 ** (-E[h] / c(psi)))
+    labels = np.r_[np.zeros(450), np.ones(50)]
+    assert abs(roc_auc(labels, ours) - roc_auc(labels, theirs)) < 0.01
+
+
+def test_batch_iforest_is_deterministic_for_a_seed_and_scores_new_rows_as_its_own():
+    X = planted(n=300, dim=8)
+    a, b = BatchIForest(random_state=3).fit(X), BatchIForest(random_state=3).fit(X)
+    np.testing.assert_array_equal(a.decision_scores_, b.decision_scores_)
+    assert not np.array_equal(a.decision_scores_, BatchIForest(random_state=4).fit(X).decision_scores_)
+    np.testing.assert_array_equal(a.decision_function(X), a.decision_scores_)
+    assert np.argmax(a.decision_scores_) == 17
+
+
+@pytest.mark.parametrize("n", [2, 3, 17, 256, 257])
+def test_batch_iforest_takes_any_fleet_size_and_constant_features(n):
+    X = planted(n=max(n, 18), dim=4)[:n]
+    X[:, 1] = 0.5  # a constant feature: never split on
+    scores = fit_scores(BatchIForest(n_estimators=20, random_state=0), X)
+    assert scores.shape == (n,) and np.isfinite(scores).all() and (scores > 0).all() and (scores <= 1).all()
+    same = fit_scores(BatchIForest(n_estimators=5, random_state=0), np.ones((n, 3)))  # nothing to isolate
+    assert np.allclose(same, same[0])
+
+
+def test_batch_iforest_refuses_bad_arguments_naming_them():
+    with pytest.raises(ValueError, match="n_estimators=0"):
+        BatchIForest(n_estimators=0).fit(planted())
+    with pytest.raises(ValueError, match="max_samples=1"):
+        BatchIForest(max_samples=1).fit(planted())
+
+
+def test_roc_auc_by_midranks_is_scikit_learns():
+    from sklearn.metrics import roc_auc_score
+
+    rng = np.random.default_rng(1)
+    for trial in range(50):
+        n = int(rng.integers(4, 300))
+        labels = np.arange(n) < max(1, n // 7)
+        scores = rng.integers(0, 6, size=n).astype(float) if trial % 2 else rng.normal(size=n)  # ties, or none
+        assert roc_auc(labels, scores) == pytest.approx(roc_auc_score(labels, scores), abs=1e-12)

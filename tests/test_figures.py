@@ -46,7 +46,7 @@ def test_a_sweep_assembles_its_runs_and_a_killed_task_reruns_alone(tmp_path):
     with initialize_config_dir(str(ROOT / "recipes" / "config" / "figures"), version_base=None):
         cfg = compose("config", overrides=[o for o in TINY if o != "progress=false"] + ["run_dir=/x"])
     (_, overrides), = [t for t in module.tasks_of(cfg) if t[0] == "T2"]
-    args = ("objective", "6", module.RECIPE, f"body={cfg.body}", *module.COMMON, "preset=smoke", *overrides)
+    args = ("objective", "2", module.RECIPE, f"body={cfg.body}", *module.COMMON, "preset=smoke", *overrides)
     killed = Task("T2", str(ROOT / "tests" / "faults.py"), args, tmp_path / "killed" / "tasks" / "T2")
     codes = run_sweep([killed], num_cpus=1, progress=False)
     assert codes["T2"] != 0 and not killed.done and any(killed.run_dir.rglob("search.pt"))

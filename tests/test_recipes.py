@@ -46,7 +46,8 @@ def check_summary(methods, expected):
 
 @pytest.mark.slow
 def test_intersad_t_smoke(tmp_path):
-    proc = run_recipe("intersad_t.py", "preset=smoke", f"run_dir={tmp_path}", "train.seeds=[0, 3]")
+    proc = run_recipe("intersad_t.py", "preset=smoke", f"run_dir={tmp_path}", "train.seeds=[0, 3]",
+                      "baselines.ablations=[sen,erm]")  # RQ3's ablations too (the default run is Table II's)
     results = json.loads((tmp_path / "results.json").read_text())
     check_summary(results["methods"], T_METHODS)
     for name, s in results["methods"].items():  # trained methods: one entry pooling both seeds

@@ -35,7 +35,7 @@ CRASH_RUNS = {"in-place replay": SMALL_RUN, "wrapping replay": [*SMALL_RUN, "rep
 KILLS = {
     # the paper loop and its ablation take 35 optimiser steps each (5 warm-up iterations of 1, then
     # 2 per iteration), DDPG 10 per updating iteration: step#40 and step#15 die inside DDPG's updates
-    "in-place replay": [("objective", 3), ("replace", 3), ("save", 2), ("step", 3), ("step", 24), ("dump", 1),
+    "in-place replay": [("objective", 2), ("replace", 3), ("save", 2), ("step", 3), ("step", 24), ("dump", 1),
                         ("step", 30), ("step", 40), ("step", 15), ("probe", 2)],
     # step#27 and step#12: the paper loop killed at iteration ~16, after the buffer wrapped over slots
     # its checkpoint at 10 still holds (from scratch: 5 warm-up iterations of 1 step, then 2 per iteration)
@@ -68,10 +68,11 @@ BAD = [
     ("intersad_t", "test.anomaly_ratio=1.5", "test.anomaly_ratio=1.5: must be a finite number > 0 and < 1"),
     ("intersad_t", "test.repeats=0", "test.repeats=0: must be an int >= 1"),
     ("intersad_t", "workers=0", "workers=0: must be an int >= 1"),
-    ("intersad_t", "proxy.surrogates={lof:batch_iforest}", "proxy.surrogates={'lof': 'batch_iforest'}: ['lof'] not in"),
+    ("intersad_t", "proxy.surrogates={iforest:bogus}", "proxy.surrogates={iforest: bogus}: iforest: unknown detector"),
     ("intersad_t", "test.num_systems=0", "test.num_systems=0: must be an int >= 2"),
     ("intersad_t", "test.num_systems=5", "test.num_systems=5 with test.anomaly_ratio=0.1: 0 anomalous systems"),
-    ("intersad_t", "test.detector=bogus", "test.detector=bogus: unknown detector 'bogus'; short names: ['copod'"),
+    ("intersad_t", "test.detector=bogus",
+     "test.detector=bogus: unknown detector 'bogus'; short names: ['batch_iforest', 'copod'"),
     ("intersad_t", "test.detector={name:iforest,trees:5}", "test.detector={name: iforest, trees: 5}: got an"),
     ("intersad_t", "test.detector={_target_:no.Such}", "test.detector={_target_: no.Such}: _target_ 'no.Such'"),
     ("intersad_t", "test.detector={name:iforest,n_estimators:-3}", "test.detector={name: iforest, n_estimators: -3}:"
@@ -126,6 +127,8 @@ def test_the_shipped_configs_pass_validation(recipe):
     module = _recipe(recipe)
     for preset in ("smoke", "full"):
         validate(_compose(recipe, [f"preset={preset}"]), module.RULES, module.CHECKS)
+    if recipe == "intersad_t":  # the default run is Table II's: the ablations (RQ3) only on request
+        assert list(_compose(recipe, []).baselines.ablations) == []
 
 
 def _run(recipe, *args, faults=None, env=ENV):
