@@ -7,8 +7,9 @@ cannot change it: a ``ScorePool`` of any kind returns what a serial loop returns
 - ``ScorePool(1)``: in this process, one candidate after another.
 - ``ScorePool(n)``: ``n`` worker processes on this machine (``spawn``ed, each pinned to one CPU of
   this process's, so a worker's threaded MuJoCo fleet and torch use one core). A worker dies with
-  the run that started it: it polls its parent and exits the moment it is gone, so a run killed at
-  any instant (``kill -9`` included) leaves no process behind.
+  the run that started it: it polls its parent every 0.1 s and exits once it is gone (a worker
+  still starting checks as it starts), so a run killed at any instant (``kill -9`` included)
+  leaves no process behind.
 - ``ScorePool(address=...)``: Ray tasks of one CPU each, on the cluster at ``address`` (``"auto"``:
   the running one) or on a new local Ray instance (``"local"``). Ray ends a dead driver's tasks.
 
