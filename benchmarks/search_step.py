@@ -97,8 +97,7 @@ def main(argv=None) -> dict:
           f"Spearman {rho:.3f} (scikit-learn reseeded: {ceiling:.3f}); regret {regret:.4f}")
 
     if not args.no_search:
-        fresh = range(1, 1 + (cfg.proxy.validation if cfg.search.finalists else 0))
-        validators = [registry.make_proxy(cfg, 0, v) for v in fresh]
+        validators = registry.make_validators(cfg, 0)
         schedule = SearchSchedule(**cfg.search)
         start = time.perf_counter()
         with ScorePool(cfg.workers, address=cfg.ray.address) as pool:

@@ -83,7 +83,8 @@ class BatchIForest(Detector):
         child = np.repeat(np.arange(trees * nodes, dtype=np.int32), 2)  # [2g, 2g + 1]: left, right; a leaf: itself
         size = np.zeros(trees * nodes, dtype=np.int32)
         tree = np.repeat(np.arange(trees, dtype=np.int32), psi)  # each sampled row's tree
-        rows = (np.argpartition(rng.random((trees, n)), psi - 1, axis=1)[:, :psi] * d).ravel()  # no replacement
+        sample = np.argpartition(rng.random((trees, n)), psi - 1, axis=1)[:, :psi].ravel()  # no replacement
+        rows = sample * d  # each sampled row's offset in X, flat
         at = tree * nodes  # each sampled row's node, flat
         for level in range(depth):
             first, width = 2 ** level - 1, 2 ** level  # this level's slots of each tree
@@ -111,9 +112,9 @@ class BatchIForest(Detector):
         self.scale_ = float(_average_path(psi))
         # the fleet's own scores: a sampled row's leaf is known from the growth; the rest walk the trees
         leaf = np.zeros((trees, n), dtype=np.int32)
-        leaf[tree, rows // d] = at
+        leaf[tree, sample] = at
         unseen = np.ones((trees, n), dtype=bool)
-        unseen[tree, rows // d] = False
+        unseen[tree, sample] = False
         t, i = np.nonzero(unseen)
         leaf[t, i] = self._walk(X, (t * nodes).astype(np.int32), (i * d).astype(np.int32))
         return self._from_leaves(leaf)

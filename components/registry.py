@@ -311,6 +311,13 @@ def make_proxy(cfg, seed: int, fresh: int = 0, surrogates: bool = True):
                             feature=cfg.test.feature, seed=p.seed_offset + seed + 1_000_000 * fresh, **protocol)
 
 
+def make_validators(cfg, seed: int) -> list:
+    """The fresh proxies a seed's search re-scores its finalists on: ``proxy.validation`` of them
+    (none when ``search.finalists`` is 0), ``make_proxy(cfg, seed, fresh)`` for fresh = 1, 2, ..."""
+    count = cfg.proxy.validation if cfg.search.finalists else 0
+    return [make_proxy(cfg, seed, fresh) for fresh in range(1, 1 + count)]
+
+
 def make_systems(env, *, num_systems: int, anomaly_ratio: float, seed: int, strength: float | None = None,
                  num_probe: int | None = None):
     """Any recipe's fleet from its ``env`` section: users who fake clicks on a share ``strength`` of

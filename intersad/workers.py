@@ -13,8 +13,9 @@ cannot change it: a ``ScorePool`` of any kind returns what a serial loop returns
 - ``ScorePool(address=...)``: Ray tasks of one CPU each, on the cluster at ``address`` (``"auto"``:
   the running one) or on a new local Ray instance (``"local"``). Ray ends a dead driver's tasks.
 
-An objective travels to a worker once, serialised with cloudpickle (``SensitivityProxy`` pickles as
-its arguments and rebuilds its fleet there); each worker keeps the objectives it has seen.
+An objective is serialised once, with cloudpickle (``SensitivityProxy`` pickles as its arguments,
+under a kilobyte, and rebuilds its fleet there); its bytes go with each local task (once into Ray's
+object store), and each worker unpickles it once and keeps the objectives it has seen.
 """
 
 from __future__ import annotations

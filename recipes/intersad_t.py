@@ -128,9 +128,7 @@ def main(cfg: DictConfig) -> None:
     # best of the search's initial random sequences (both picked among finalists re-scored on fresh
     # proxies, proxy.validation). Every seed's search side by side, their candidates scored by
     # `workers` processes (or on the Ray cluster at ray.address).
-    fresh = range(1, 1 + (cfg.proxy.validation if cfg.search.finalists else 0))
-    proxies = {seed: (registry.make_proxy(cfg, seed), [registry.make_proxy(cfg, seed, v) for v in fresh])
-               for seed in run.seeds}
+    proxies = {seed: (registry.make_proxy(cfg, seed), registry.make_validators(cfg, seed)) for seed in run.seeds}
     with ScorePool(cfg.workers, address=cfg.ray.address) as pool:
         searches = run.searches("InterSAD-T", proxies, horizon=cfg.env.horizon, action_dim=action_dim, pool=pool)
 
