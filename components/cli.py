@@ -17,6 +17,8 @@ Probes every system of FLEET once with the checkpoint's probe, scores them with 
         - {name: nominal, repeat: 90}
         - {name: worn, repeat: 10, label: 1, defect: [{kind: actuator, field: gear, names: [hip], scale: 0.8}]}
 
+  A label is 0 or 1 (true / false); systems left unlabelled are ranked but not in the metrics.
+
 The probe runs under the checkpoint run's settings (horizon, observation noise, reset, mass,
 control step). A bad argument prints one line (``error: ...``) and exits with status 2.
 """
@@ -32,9 +34,9 @@ from omegaconf import OmegaConf
 
 from components import registry
 from intersad.checkpoint import load_checkpoint
-from intersad.config import ConfigError, one_line_errors
+from intersad.config import ArgumentParser, ConfigError, human_bytes, one_line_errors, physical_memory, system_bytes
 from intersad.evaluation import Method
-from intersad.fleet import FleetEnv
+from intersad.fleet import FleetEnv, compile_system
 from intersad.screening import screen
 
 PROBE_SETTINGS = ("horizon", "obs_noise", "reset", "mass", "control_timestep", "backend")
@@ -43,36 +45,86 @@ PROBE_SETTINGS = ("horizon", "obs_noise", "reset", "mass", "control_timestep", "
 def checkpoint_method(state: dict, detector=None) -> Method:
     """The method a checkpoint holds: its policy, encoder (a trained loop's) and detector, which is
     ``detector`` if given, else the one its probe search chose, else its run's ``test.detector``."""
-    config, modules = state["config"], state["modules"]
+    config, modules = state["config"], registry.restore(state)
     chosen = state["extra"].get("detector")
     if detector is None and chosen is not None:  # a search's choice among its run's proxy.detectors
         detector = next((d for d in config.get("proxy", {}).get("detectors", []) if registry.key(d) == chosen), chosen)
     detector = config["test"]["detector"] if detector is None else detector
-    encoder = getattr(modules.get("model_loss"), "encoder", None)  # a searched probe has no encoder
+    if "policy" not in modules:
+        raise ConfigError("the checkpoint holds no policy to probe with")
     return Method("checkpoint", modules["policy"], registry.build("detector", detector), config["test"]["feature"],
-                  encoder=encoder)
+                  encoder=modules.get("model_loss.encoder"))  # a searched probe has no encoder
 
 
-def _labels_csv(path: Path, names: list[str]) -> list[bool] | None:
+LABELS = "0 or 1 (or true/false), or left out (unlabelled)"
+CSV_LABELS = {"0": False, "1": True, "false": False, "true": True, "": None}
+
+
+def _label(value, where: str) -> bool | None:
+    """A system's label as written: 0 / 1, true / false, or None (unlabelled)."""
+    if value is None or isinstance(value, bool):
+        return value
+    if isinstance(value, int) and value in (0, 1):
+        return bool(value)
+    raise ConfigError(f"{where}={value}: must be {LABELS}")
+
+
+def _labels_csv(path: Path, names: list[str]) -> list[bool | None] | None:
     if not path.is_file():
         return None
-    with open(path) as f:
-        rows = {r["system"]: r["label"] for r in csv.DictReader(f)}
+    with open(path, newline="") as f:
+        reader = csv.DictReader(f)
+        if not {"system", "label"} <= set(reader.fieldnames or ()):
+            raise ConfigError(f"{path.name}: columns {reader.fieldnames}; a labels file has a header system,label")
+        rows = {}
+        for line, row in enumerate(reader, start=2):
+            name, text = row["system"], (row["label"] or "").strip()
+            where = f"{path.name}: line {line} ({name}) label"
+            if name not in names:
+                raise ConfigError(f"{where}: no system {name!r} in the fleet (its files: {names[:5]}...)")
+            if name in rows:
+                raise ConfigError(f"{where}: {name!r} labelled twice")
+            if text.lower() not in CSV_LABELS:
+                raise ConfigError(f"{where}={text}: must be 0 or 1 (or true/false), or empty (unlabelled)")
+            rows[name] = CSV_LABELS[text.lower()]
     missing = [n for n in names if n not in rows]
     if missing:
-        raise ConfigError(f"{path}: no label for systems {missing[:5]} (rows: system,label)")
-    return [rows[n].strip() in ("1", "true", "True") for n in names]
+        raise ConfigError(f"{path.name}: no row for systems {missing[:5]} (rows: system,label; an empty label: "
+                          f"unlabelled)")
+    return [rows[n] for n in names]
 
 
-def load_fleet(path: str | os.PathLike, env: dict, seed: int = 0) -> tuple[FleetEnv, list[str], list[bool] | None]:
+def _yaml_fleet(path: Path) -> dict:
+    import yaml
+
+    try:
+        spec = OmegaConf.to_container(OmegaConf.load(path), resolve=True)
+    except yaml.YAMLError as e:
+        mark = getattr(e, "problem_mark", None)
+        where = f" at line {mark.line + 1}, column {mark.column + 1}" if mark is not None else ""
+        raise ConfigError(f"not valid YAML{where}: {getattr(e, 'problem', None) or e}") from e
+    except Exception as e:  # OmegaConf's own: an interpolation that does not resolve...
+        raise ConfigError(f"cannot read it: {' '.join(str(e).split())[:300]}") from e
+    if not isinstance(spec, dict) or not isinstance(spec.get("systems"), list) or not spec["systems"]:
+        raise ConfigError("a YAML fleet is a mapping with a non-empty list 'systems' (and optionally 'body')")
+    unknown = sorted(set(spec) - {"body", "systems"})
+    if unknown:
+        raise ConfigError(f"{unknown[0]}: unknown key (a YAML fleet has body and systems)")
+    return spec
+
+
+def load_fleet(path: str | os.PathLike, env: dict, seed: int = 0
+               ) -> tuple[FleetEnv, list[str], list[bool | None] | None]:
     """The fleet ``path`` describes (a directory of MJCF files or a YAML file), probed under ``env``'s
-    settings: ``(fleet, names, labels or None)``."""
+    settings: ``(fleet, names, labels or None)``; a label is None for a system left unlabelled (the
+    metrics read the labelled ones). A bad entry is a ``ConfigError`` naming it within the file,
+    ``systems[3].repeat=five: must be an int >= 1`` (``intersad screen`` puts the file's path first)."""
     path = Path(path)
     settings = {k: env[k] for k in PROBE_SETTINGS if k in env}
     if path.is_dir():
         files = sorted(path.glob("*.xml"))
         if len(files) < 2:
-            raise ConfigError(f"{path}: {len(files)} MJCF files (*.xml); a fleet to screen needs >= 2")
+            raise ConfigError(f"{len(files)} MJCF files (*.xml); a fleet to screen needs >= 2")
         trained = env["body"]  # a name, a path, or {path, sensors, reward_sensor}: each file read alike
         options = {k: v for k, v in trained.items() if k != "path"} if isinstance(trained, dict) else {}
         body = registry.body(trained)
@@ -80,34 +132,77 @@ def load_fleet(path: str | os.PathLike, env: dict, seed: int = 0) -> tuple[Fleet
         names = [f.stem for f in files]
         labels = _labels_csv(path / "labels.csv", names)
     elif path.is_file():
-        spec = OmegaConf.to_container(OmegaConf.load(path), resolve=True)
-        if not isinstance(spec, dict) or not isinstance(spec.get("systems"), list):
-            raise ConfigError(f"{path}: a YAML fleet is a mapping with a list 'systems' (and optionally 'body')")
+        spec = _yaml_fleet(path)
         body_value = spec.get("body", env["body"])
         if isinstance(body_value, str) and not os.path.isabs(body_value) and body_value not in registry.BODIES:
             body_value = str(path.parent / body_value)  # a file named relative to the fleet file
-        body = registry.body(body_value)
-        systems, names, given = [], [], []
+        try:
+            body = registry.body(body_value)
+        except (ValueError, FileNotFoundError, KeyError, TypeError) as e:
+            raise ConfigError(f"body={spec.get('body', body_value)}: {e}") from e
+        systems, names, labels, owner = [], [], [], {}
+        obs, act, physics = registry.system_sizes({**settings, "body": body})
+        each, total = system_bytes(env.get("horizon", 1), obs, act, physics), 0
         for i, entry in enumerate(spec["systems"]):
-            entry = entry or {}
-            unknown = set(entry) - {"name", "repeat", "label", "defect"}
+            where = f"systems[{i}]"
+            entry = {} if entry is None else entry
+            if not isinstance(entry, dict):
+                raise ConfigError(f"{where}={entry}: must be a mapping {{name, repeat, label, defect}}")
+            unknown = sorted(set(entry) - {"name", "repeat", "label", "defect"})
             if unknown:
-                raise ConfigError(f"{path}: systems entry {i} has unknown keys {sorted(unknown)} "
-                                  f"(name, repeat, label, defect)")
-            defect = registry.defect(entry["defect"], body.name) if entry.get("defect") is not None else None
-            repeat = int(entry.get("repeat", 1))
-            name = str(entry.get("name", f"system{i}"))
+                raise ConfigError(f"{where}.{unknown[0]}: unknown key (a system has name, repeat, label, defect)")
+            repeat = entry.get("repeat", 1)
+            if not isinstance(repeat, int) or isinstance(repeat, bool) or repeat < 1:
+                raise ConfigError(f"{where}.repeat={repeat}: must be an int >= 1")
+            total += repeat
+            if total * each > physical_memory():
+                raise ConfigError(f"{where}.repeat={repeat}: {total} systems would hold at least "
+                                  f"{human_bytes(total * each)} in memory, more than this machine's "
+                                  f"{human_bytes(physical_memory())}")
+            name = entry.get("name", f"system{i}")
+            if not isinstance(name, (str, int)) or isinstance(name, bool) or str(name) == "":
+                raise ConfigError(f"{where}.name={name}: must be a non-empty string")
+            label = _label(entry.get("label"), f"{where}.label")
+            try:
+                defect = registry.defect(entry["defect"], body.name) if entry.get("defect") is not None else None
+                compile_system(body, defect, settings.get("mass", "density"))  # an edit the body cannot take
+            except (ValueError, KeyError, TypeError) as e:  # DefectError included
+                raise ConfigError(f"{where}.defect: {e}") from e
             for r in range(repeat):
+                system = str(name) if repeat == 1 else f"{name}_{r}"
+                if system in owner:
+                    raise ConfigError(f"{where}.name={name}: system {system!r} is named by systems[{owner[system]}] "
+                                      f"too; names must be unique (a repeated entry's are name_0, name_1...)")
+                owner[system] = i
                 systems.append(defect)
-                names.append(name if repeat == 1 else f"{name}_{r}")
-                given.append(entry.get("label"))
-        if any(g is None for g in given) and not all(g is None for g in given):
-            raise ConfigError(f"{path}: some systems have a label and some do not; label all or none")
-        labels = None if given[0] is None else [bool(g) for g in given]
+                names.append(system)
+                labels.append(label)
+        if len(systems) < 2:
+            raise ConfigError(f"{len(systems)} system; a fleet to screen needs >= 2")
+        labels = None if all(x is None for x in labels) else labels
     else:
-        raise ConfigError(f"{path}: no such fleet (a directory of MJCF files or a YAML file)")
-    fleet = FleetEnv(body, systems, labels=labels or [False] * len(systems), seed=seed, **settings)
+        raise ConfigError("no such fleet (a directory of MJCF files or a YAML file)")
+    fleet = FleetEnv(body, systems, labels=[bool(x) for x in labels or [False] * len(systems)], seed=seed, **settings)
     return fleet, names, labels
+
+
+def detector_option(value: str | None, option: str = "--detector"):
+    """A ``--detector`` as typed: a short name, or ``{name: iforest, n_estimators: 300}`` /
+    ``{_target_: module.Class, ...}`` (read as the command line of a recipe reads a value); checked as
+    the config's detectors are."""
+    if value is None:
+        return None
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+
+    try:
+        detector = OverridesParser.create().parse_overrides([f"detector={value}"])[0].value()
+    except Exception as e:  # OverrideParseException
+        raise ConfigError(f"{option}={value}: not a name or a mapping {{name: ..., arg: ...}}: "
+                          f"{str(e).splitlines()[0]}") from e
+    problem = registry.rule("detector")(detector)
+    if problem:
+        raise ConfigError(f"{option}={value}: {problem}")
+    return detector
 
 
 def _screen(args) -> dict:
@@ -135,17 +230,29 @@ def _screen(args) -> dict:
 
 @one_line_errors
 def main(argv=None) -> None:
-    parser = argparse.ArgumentParser(prog="intersad", description=__doc__,
-                                     formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = ArgumentParser(prog="intersad", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     commands = parser.add_subparsers(dest="command", required=True)
     s = commands.add_parser("screen", help="rank the systems of a fleet with a trained checkpoint")
     s.add_argument("checkpoint", help="a run's checkpoints/<method>/seed<S>/checkpoint.pt")
     s.add_argument("fleet", help="a directory of MJCF files or a YAML fleet")
     s.add_argument("--out", default="screening", help="where scores.csv and ranking.png go (default: screening)")
     s.add_argument("--top", type=int, default=10, help="how many top ranks to print")
-    s.add_argument("--detector", default=None, help="a detector's short name (default: the checkpoint's)")
+    s.add_argument("--detector", default=None, help="a detector's short name or {name: iforest, n_estimators: 300} "
+                   "or {_target_: ...} (default: the checkpoint's)")
     s.add_argument("--seed", type=int, default=0, help="seeds the initial states, noise and detector")
-    _screen(parser.parse_args(argv))  # returns nothing: a console script exits with main()'s value
+    args = parser.parse_args(argv)
+    if args.top < 1:
+        raise ConfigError(f"--top={args.top}: must be an int >= 1")
+    if args.seed < 0:
+        raise ConfigError(f"--seed={args.seed}: must be an int >= 0")
+    if Path(args.out).exists() and not Path(args.out).is_dir():
+        raise ConfigError(f"--out={args.out}: a file, not a directory (scores.csv and ranking.png go in it)")
+    args.detector = detector_option(args.detector)
+    found = _screen(args)
+    if 0 < found["labelled"] < len(found["systems"]):  # partly labelled: say what the metrics read
+        print(f"metrics over the {found['labelled']} labelled systems of {len(found['systems'])}"
+              + ("" if found["metrics"] else ": one class only among them, none computed"))
+    # returns nothing: a console script exits with main()'s value
 
 
 if __name__ == "__main__":

@@ -27,6 +27,7 @@ import inspect
 import os
 from typing import Any, Callable, Mapping
 
+import mujoco
 import numpy as np
 import torch
 from omegaconf import DictConfig, ListConfig, OmegaConf
@@ -35,7 +36,9 @@ from components import bodies, defects, detectors, encoders, policies, users
 from intersad import fleet as fleets
 from intersad.anomalies import RewardBias, RewardScale, choose_anomalous
 from intersad.body_contract import Body
+from intersad.config import ConfigError
 from intersad.detectors import seeded
+from intersad.probes import OpenLoopSequence
 from intersad.spec_edits import Defect, DefectError, as_defect
 
 BODIES: dict[str, Body] = {b.name: b for b in (bodies.CHEETAH, bodies.WALKER, bodies.HOPPER, bodies.QUADRUPED,
@@ -65,6 +68,9 @@ ENCODERS: dict[str, type] = {"lstm": encoders.LSTMSeq, "gru": encoders.GRUSeq, "
 POLICIES: dict[str, Callable] = {"mlp": policies.make_policy}
 REWARD_ANOMALIES: dict[str, type] = {"scale": RewardScale, "bias": RewardBias}
 USERS: dict[str, type] = {"synthetic": users.SyntheticUsersEnv, "virtualtaobao": users.VirtualTaobaoEnv}
+#: open-loop probes, as a checkpoint rebuilds them before loading the sequence (``OpenLoopSequence.build_spec``)
+PROBES: dict[str, Callable] = {
+    "open_loop": lambda horizon, action_dim: OpenLoopSequence(torch.zeros(horizon, action_dim))}
 
 # part -> (short names, how a short name's entry makes the object from the build's args and keywords)
 _PARTS: dict[str, tuple[Mapping, Callable]] = {
@@ -74,6 +80,7 @@ _PARTS: dict[str, tuple[Mapping, Callable]] = {
     "policy": (POLICIES, lambda entry, args, kw: entry(*args, **{**kw, "hidden": tuple(kw.get("hidden", (400, 300)))})),
     "reward_anomaly": (REWARD_ANOMALIES, lambda entry, args, kw: entry(*args, **kw)),
     "users": (USERS, lambda entry, args, kw: users.make_users(entry, *args, **kw)),
+    "probe": (PROBES, lambda entry, args, kw: entry(*args, **kw)),
 }
 #: the arguments the recipes pass at build time (by keyword, reward anomalies by position), which a
 #: ``_target_`` receives as well
@@ -82,6 +89,7 @@ CONTEXT = {
     "encoder": ("obs_dim", "action_dim", "hidden", "embed_dim", "horizon"),
     "decoder": ("obs_dim", "action_dim", "hidden", "embed_dim", "horizon", "target"),
     "policy": ("obs_dim", "action_dim"),
+    "probe": ("horizon", "action_dim"),
     "reward_anomaly": ("anomalous", "strength"),
     "users": ("num_users", "anomaly_ratio", "fake_click_ratio", "num_probe", "horizon", "seed", "weights_dir",
               "obs_noise"),
@@ -124,10 +132,35 @@ def build(part: str, value, *args, **context) -> Any:
     if name is None:
         from hydra.utils import instantiate
 
-        return instantiate(kw, *args, _convert_="all", **context)
-    if name not in names:
+        built = instantiate(kw, *args, _convert_="all", **context)
+    elif name not in names:
         raise KeyError(f"unknown {part} {name!r}; short names: {sorted(names)}, or {{_target_: module.Class}}")
-    return make(names[name], args, {**kw, **context})
+    else:
+        built = make(names[name], args, {**kw, **context})
+    if isinstance(built, torch.nn.Module) and not args:
+        # how to build it again: a checkpoint stores this beside the weights, never the module itself
+        built.build_spec = {"part": part, "value": _plain(value), "context": dict(context)}
+    return built
+
+
+def restore(state: dict, names=("policy", "model_loss.encoder")) -> dict[str, torch.nn.Module]:
+    """The modules ``names`` of a checkpoint (``intersad.checkpoint.load_checkpoint``'s dict) that it
+    holds: each rebuilt from how it was built (``state["builds"]``) and loaded with its weights."""
+    out = {}
+    for path in names:
+        spec = state["builds"].get(path)
+        if spec is None:
+            continue
+        try:
+            module = build(spec["part"], spec["value"], **spec["context"])
+            prefix = spec["weights"]
+            module.load_state_dict({k[len(prefix):]: v for k, v in state["state_dicts"][path.split(".")[0]].items()
+                                    if k.startswith(prefix)})
+        except Exception as e:  # a class changed since, an edited file
+            raise ConfigError(f"the checkpoint's {path} ({spec.get('value')}) does not rebuild: "
+                              f"{' '.join(str(e).split())[:300]}") from e
+        out[path] = module
+    return out
 
 
 def key(value) -> str:
@@ -261,6 +294,21 @@ def body_rule(value) -> str | None:
         body(value)
     except (ValueError, FileNotFoundError, KeyError, TypeError) as e:
         return str(e)
+
+
+def system_sizes(env) -> tuple[int, int, int]:
+    """One system's observation and action sizes and the bytes of its simulation state, for the
+    recipes' memory check (``intersad.config.memory_fits``). Users: the shipped simulators' sizes. A
+    body that does not build counts as the smallest (it is refused where the fleet is built)."""
+    env = _plain(env)
+    if env.get("kind") == "users":
+        return users.users_env.OBS_DIM, users.users_env.ACTION_DIM, 0
+    try:
+        the_body = body(env["body"])
+        model = fleets.compile_system(the_body, None, env.get("mass", "density"))
+    except Exception:
+        return 1, 1, 0
+    return the_body.obs_dim, the_body.action_dim, mujoco.MjData(model).nbuffer
 
 
 def defect(value, body_name: str | None = None) -> Defect | None:

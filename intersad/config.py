@@ -4,15 +4,23 @@ A recipe declares a rule per key (``{"train.batch_size": integer(min=2), ...}``)
 ``validate(cfg, rules)`` first; a bad value is a ``ConfigError`` whose message starts with the key
 as the user types it on the command line: ``train.batch_size=0: must be an int >= 2``. Wrapped in
 ``one_line_errors``, a recipe prints that line and exits with status 2 (``HYDRA_FULL_ERROR=1``
-shows the traceback instead).
+shows the traceback instead). Keys a component's own dataclass checks are checked by building it
+(``search_schedule``, ``train_schedule``), sizes against this machine's memory by ``memory_fits``,
+and what Hydra itself refuses (an unknown key or preset, a malformed override) by
+``checked_overrides``, over ``@hydra.main``, in the same one line.
 """
 
 from __future__ import annotations
 
+import argparse
+import dataclasses
+import difflib
 import functools
+import inspect
 import math
 import os
 import sys
+from pathlib import Path
 from typing import Callable
 
 from omegaconf import DictConfig, ListConfig, OmegaConf
@@ -138,7 +146,7 @@ def validate(cfg: DictConfig, rules: dict[str, Rule], checks: tuple[Callable[[Di
             value = OmegaConf.to_container(value, resolve=True)
         problem = rule(value)
         if problem:
-            raise ConfigError(f"{key}={_show(value)}: {problem}")
+            raise ConfigError(f"{key}={shown(value)}: {problem}")
     for check in checks:
         problem = check(cfg)
         if problem:
@@ -148,7 +156,10 @@ def validate(cfg: DictConfig, rules: dict[str, Rule], checks: tuple[Callable[[Di
 _MISSING = object()
 
 
-def _show(value) -> str:
+def shown(value) -> str:
+    """A value as the command line writes it: lists and mappings without quotes, true and false."""
+    if isinstance(value, bool):
+        return str(value).lower()
     return str(value).replace("'", "") if isinstance(value, (list, dict)) else str(value)
 
 
@@ -160,12 +171,24 @@ def one_line_errors(main: Callable) -> Callable:
         try:
             return main(*args, **kwargs)
         except ConfigError as e:
-            if os.environ.get("HYDRA_FULL_ERROR") == "1":
-                raise
-            print(f"error: {e}", file=sys.stderr)
-            sys.exit(2)
+            _exit(e)
 
     return wrapped
+
+
+def _exit(error: ConfigError):
+    if os.environ.get("HYDRA_FULL_ERROR") == "1":
+        raise error
+    print(f"error: {' '.join(str(error).split())}", file=sys.stderr)  # one line, whatever the message held
+    sys.exit(2)
+
+
+class ArgumentParser(argparse.ArgumentParser):
+    """argparse's parser, but a bad option is a ``ConfigError`` (one line under ``one_line_errors``), not a
+    usage screen."""
+
+    def error(self, message):
+        raise ConfigError(message)
 
 
 def text(v):
@@ -179,13 +202,12 @@ def recipe_rules(*, features) -> dict[str, Rule]:
     checked by their registry's rules."""
     from intersad.tracking import BACKENDS, WANDB_MODES
 
-    positive = number(min=0, open_min=True)
     return {
         "seed": integer(min=0), "run_dir": text, "progress": boolean, "torch_threads": integer(min=1),
         "train.seeds": seeds, "train.num_systems": integer(min=2), "train.batch_size": integer(min=2),
-        "train.iterations": integer(min=1), "train.warmup": integer(min=0), "train.lr_model": positive,
-        "train.lr_policy": positive, "train.grad_clip": positive, "train.checkpoint_every": integer(min=0),
-        "train.select_every": integer(min=0), "train.log_every": integer(min=1), "train.snapshot_every": integer(min=0),
+        # the rest of train.* is TrainSchedule's (train_schedule); a recipe trains one iteration at least,
+        # as a method's checkpoint, which score.py reads, is written at its last
+        "train.iterations": integer(min=1),
         "model.hidden": integer(min=1), "model.embed_dim": integer(min=1),
         "replay.capacity": integer(min=1), "replay.scratch_dir": optional(text),
         "test.num_systems": integer(min=2), "test.anomaly_ratio": number(min=0, max=1, open_min=True, open_max=True),
@@ -195,11 +217,35 @@ def recipe_rules(*, features) -> dict[str, Rule]:
     }
 
 
-#: the probe search's schedule (``intersad.probe_search.SearchSchedule``), in each recipe that searches
-SEARCH_RULES: dict[str, Rule] = {
-    "search.initial": integer(min=1), "search.generations": integer(min=0), "search.population": integer(min=1),
-    "search.elites": integer(min=1), "search.mutation_std": number(min=0, open_min=True),
-}
+def _schedule_problem(cls, section: str, values: dict) -> str | None:
+    """What ``cls(**values)`` (a schedule dataclass) refuses, as ``section.key=value: what is wrong``."""
+    types = {f.name: f.type for f in dataclasses.fields(cls)}
+    for name, value in values.items():
+        if name not in types:
+            return f"{section}.{name}: not a setting of {cls.__name__} (its settings: {', '.join(types)})"
+    try:
+        cls(**values)
+    except ConfigError as e:  # named as typed: "search.elites=30: must be <= search.initial=4"
+        return str(e)
+
+
+def search_schedule(cfg: DictConfig) -> str | None:
+    """``search.*``, checked by ``SearchSchedule`` itself, built as the run builds it."""
+    from intersad.probe_search import SearchSchedule
+
+    return _schedule_problem(SearchSchedule, "search", OmegaConf.to_container(cfg.search, resolve=True))
+
+
+def train_schedule(cfg: DictConfig) -> str | None:
+    """``train.*``'s schedule keys, checked by ``TrainSchedule`` itself, built as the run builds it."""
+    from intersad.training import TrainSchedule
+
+    values = {f.name: OmegaConf.select(cfg, f"train.{f.name}", default=_MISSING)
+              for f in dataclasses.fields(TrainSchedule)}
+    missing = [k for k, v in values.items() if v is _MISSING]
+    if missing:
+        return f"train.{missing[0]}: missing from the config"
+    return _schedule_problem(TrainSchedule, "train", values)
 
 MIN_TEST_ANOMALIES = 5
 
@@ -230,6 +276,8 @@ def body_files(main: Callable) -> Callable:
         for arg in sys.argv[1:]:
             key, sep, value = arg.partition("=")
             if key == "body" and sep and value.endswith(".xml"):
+                if not os.path.isfile(value):
+                    raise ConfigError(f"{arg}: no such MJCF file ({os.path.abspath(value)})")
                 name = os.path.splitext(os.path.basename(value))[0]
                 argv += ["body=mjcf", f"env.body={os.path.abspath(value)}", f"body.name={name}"]
             else:
@@ -237,4 +285,169 @@ def body_files(main: Callable) -> Callable:
         sys.argv[1:] = argv
         return main(*args, **kwargs)
 
-    return wrapped
+    return one_line_errors(wrapped)
+
+
+def physical_memory() -> int:
+    """This machine's RAM in bytes."""
+    return os.sysconf("SC_PAGE_SIZE") * os.sysconf("SC_PHYS_PAGES")
+
+
+def human_bytes(n: float) -> str:
+    """``n`` bytes written as ``25.3 GB``."""
+    for unit in ("B", "KB", "MB", "GB", "TB"):
+        if n < 1000 or unit == "TB":
+            return f"{n:.3g} {unit}"
+        n /= 1000
+
+
+def system_bytes(horizon: int, obs_dim: int, action_dim: int, physics: int) -> int:
+    """What one probed system holds at least: float32 steps (observation and next observation, action,
+    reward and flags) and its simulation state."""
+    return horizon * 4 * (2 * obs_dim + action_dim + 4) + physics
+
+
+def memory_fits(sizes: Callable[[DictConfig], tuple[int, int, int]]) -> Callable[[DictConfig], str | None]:
+    """A check refusing fleet and replay sizes whose memory would exceed this machine's RAM, before
+    anything is built (else a run fails allocating after hours of training), naming the largest part.
+
+    ``sizes(cfg)``: one system's observation and action sizes and the bytes of its simulation state.
+    The estimate is from below, so that nothing that fits is refused: ``system_bytes`` for each system
+    of the test fleet and of a training fleet (each probed whole at some point), and the
+    trajectories the replay fills (at most ``train.iterations x train.batch_size``)."""
+
+    def check(cfg):
+        obs, act, physics = sizes(cfg)
+        horizon = cfg.env.horizon
+        system = system_bytes(horizon, obs, act, physics)
+        parts = {"test.num_systems": cfg.test.num_systems * system, "train.num_systems": cfg.train.num_systems * system,
+                 "replay.capacity": min(cfg.replay.capacity, cfg.train.iterations * cfg.train.batch_size)
+                 * horizon * 4 * (obs + act)}
+        need, have = sum(parts.values()), physical_memory()
+        if need > have:
+            key = max(parts, key=parts.get)
+            return (f"{key}={OmegaConf.select(cfg, key)}: the run would hold at least {human_bytes(need)} in "
+                    f"memory (fleets' trajectories and simulation states, replay), more than this machine's "
+                    f"{human_bytes(have)}")
+
+    return check
+
+
+def checked_overrides(config_path: str, config_name: str = "config", rules: dict | None = None,
+                      hints: dict[str, str] | None = None) -> Callable:
+    """Put over ``@hydra.main`` (with its ``config_path`` and ``config_name``): the command line's
+    overrides are composed first, and what Hydra would refuse in several lines (or accept though the
+    run would not read it) is one line ``error: <override as typed>: ...``, status 2.
+
+    Refused: an unknown key (with the closest known one), ``+key=value`` or ``++key=value`` adding a
+    key the config does not have (except inside a value a recipe rule reads whole, such as
+    ``+proxy.surrogates.lof=batch_iforest``), a section replaced by a value (``train=3``), an
+    unknown option of a config group (``hints``: what else the group accepts), and Hydra's own
+    errors (a malformed override, a sweep without ``--multirun``...). Any ``-`` flag (``--help``,
+    ``-m``, ``--cfg``...) leaves the command to Hydra unchecked, as do ``hydra.*`` overrides.
+    ``rules``: the recipe's ``validate`` rules, whose keys hold whole values."""
+    hints = hints or {}
+    whole = set(rules or ())
+
+    def decorator(main: Callable) -> Callable:
+        directory = Path(inspect.unwrap(main).__code__.co_filename).parent / config_path
+
+        @functools.wraps(main)
+        def wrapped(*args, **kwargs):
+            argv = sys.argv[1:]
+            if not any(a.startswith("-") for a in argv):
+                _check_overrides(directory.resolve(), config_name, argv, whole, hints)
+            return main(*args, **kwargs)
+
+        return one_line_errors(wrapped)
+
+    return decorator
+
+
+def _check_overrides(directory: Path, config_name: str, argv: list[str], whole: set, hints: dict) -> None:
+    from hydra import compose, initialize_config_dir
+    from hydra.core.override_parser.overrides_parser import OverridesParser
+
+    parser = OverridesParser.create()
+    groups = {p.name: sorted(f.stem for f in p.glob("*.yaml")) for p in directory.iterdir() if p.is_dir()}
+    overrides = []
+    for line in argv:
+        try:
+            override = parser.parse_overrides([line])[0]
+        except Exception as e:  # OverrideParseException
+            raise ConfigError(f"{line}: {_hydra_message(e)}") from e
+        if override.key_or_group.split(".")[0].split("/")[0] == "hydra":
+            continue  # Hydra's own settings: Hydra checks them
+        overrides.append(override)
+    for o in overrides:
+        if o.key_or_group in groups and not o.is_delete() and not o.is_sweep_override() \
+                and o.value() is not None and str(o.value()) not in groups[o.key_or_group]:
+            hint = f", {hints[o.key_or_group]}" if o.key_or_group in hints else ""
+            raise ConfigError(f"{o.input_line}: unknown {o.key_or_group}; shipped: "
+                              f"[{', '.join(groups[o.key_or_group])}]{hint}")
+
+    def composed(lines):
+        with initialize_config_dir(str(directory), version_base=None):
+            return compose(config_name, overrides=lines)
+
+    lines = [o.input_line for o in overrides]
+    try:
+        base = composed([o.input_line for o in overrides if o.key_or_group in groups])
+    except Exception as e:  # ConfigCompositionException and the like: name the first override that fails
+        raise ConfigError(_first_failing(composed, lines, e)) from e
+    for o in overrides:
+        key = o.key_or_group
+        if key in groups or o.is_delete():
+            continue
+        inside_whole, adds = any(key.startswith(k + ".") for k in whole), o.is_add() or o.is_force_add()
+        node = _node(base, key)
+        if node is None and not (adds and inside_whole):
+            close = difflib.get_close_matches(key, _paths(base), n=1, cutoff=0.6)
+            owner = next((k for k in whole if key.startswith(k + ".")), None)
+            hint = (f" (did you mean {close[0]}?)" if close else "") + (
+                f"; {owner} is a mapping of your own: +{o.input_line.lstrip('+')} adds the key" if owner else "")
+            raise ConfigError(f"{o.input_line}: no key {key} in the config{hint}")
+        if isinstance(node, DictConfig) and key not in whole and not inside_whole and not adds:
+            raise ConfigError(f"{o.input_line}: {key} is a section of the config ({', '.join(list(node)[:4])}...), "
+                              f"not a value: set its keys ({key}.<key>=...)")
+    try:
+        composed(lines)
+    except Exception as e:
+        raise ConfigError(_first_failing(composed, lines, e)) from e
+
+
+def _node(cfg: DictConfig, key: str):
+    """The node at dotted ``key`` (a ``???`` value included), or None if the config has no such key."""
+    node = cfg
+    for part in key.split("."):
+        if isinstance(node, DictConfig) and part in node.keys():
+            node = node._get_node(part)
+        elif isinstance(node, ListConfig) and part.isdigit() and int(part) < len(node):
+            node = node._get_node(int(part))
+        else:
+            return None
+    return node
+
+
+def _paths(cfg, prefix: str = "") -> list[str]:
+    out = []
+    if isinstance(cfg, DictConfig):
+        for k in cfg.keys():
+            out.append(prefix + str(k))
+            out += _paths(cfg._get_node(k), f"{prefix}{k}.")
+    return out
+
+
+def _hydra_message(error: Exception) -> str:
+    lines = [line.strip() for line in str(error).splitlines()]
+    kept = [line for line in lines if line and not line.startswith(("full_key:", "object_type=", "See https://"))]
+    return "; ".join(kept)[:400] or type(error).__name__
+
+
+def _first_failing(composed: Callable, lines: list[str], error: Exception) -> str:
+    for i in range(len(lines)):
+        try:
+            composed(lines[: i + 1])
+        except Exception as e:
+            return f"{lines[i]}: {_hydra_message(e)}"
+    return f"{' '.join(lines)}: {_hydra_message(error)}"

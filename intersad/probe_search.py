@@ -24,7 +24,6 @@ It must not read a test fleet: the objective's only labels are the perturbations
 
 from __future__ import annotations
 
-import math
 import os
 from dataclasses import dataclass
 from pathlib import Path
@@ -33,8 +32,8 @@ from typing import Callable, Sequence
 import torch
 from tqdm import tqdm
 
-from intersad.checkpoint import atomic_save
-from intersad.config import ConfigError
+from intersad.checkpoint import atomic_save, load_data
+from intersad.config import ConfigError, integer, number
 from intersad.probes import OpenLoopSequence
 from intersad.tracking import rewind
 from intersad.workers import ScorePool
@@ -62,15 +61,16 @@ class SearchSchedule:
     finalists: int = 8
 
     def __post_init__(self):
-        for name in ("initial", "generations", "population", "elites", "finalists"):
-            value, least = getattr(self, name), (0 if name in ("generations", "finalists") else 1)
-            if not isinstance(value, int) or isinstance(value, bool) or value < least:
-                raise ValueError(f"search.{name} must be an int >= {least}, got {value!r}")
-        if self.elites > self.initial:
-            raise ValueError(f"search.elites={self.elites} must be <= search.initial={self.initial}")
-        std = self.mutation_std
-        if not (isinstance(std, (int, float)) and std > 0 and math.isfinite(std)):
-            raise ValueError(f"search.mutation_std must be a finite float > 0, got {self.mutation_std!r}")
+        # the recipes' config rules of search.* are these (intersad.config.search_schedule): messages
+        # name the key as typed on the command line
+        rules = {name: integer(min=0 if name in ("generations", "finalists") else 1)
+                 for name in ("initial", "generations", "population", "elites", "finalists")}
+        for name, rule in {**rules, "mutation_std": number(min=0, open_min=True)}.items():
+            problem = rule(getattr(self, name))
+            if problem:
+                raise ConfigError(f"search.{name}={getattr(self, name)}: {problem}")
+        if self.elites > self.initial:  # the elites are drawn from the initial sequences first
+            raise ConfigError(f"search.elites={self.elites}: must be <= search.initial={self.initial}")
 
 
 @dataclass
@@ -97,6 +97,7 @@ def search_probe(
     progress: bool = True,
     pool: ScorePool | None = None,
     position: int | None = None,
+    signature: str | None = None,
 ) -> SearchResult:
     """Search an open-loop probe maximising ``objective`` (e.g. a ``SensitivityProxy``).
 
@@ -115,6 +116,8 @@ def search_probe(
     ``pool``: where candidates are scored (``intersad.workers.ScorePool``: a generation's children,
     and the finalists on each validator, side by side; default: in this process); the result does
     not depend on it. ``position``: the progress bar's line, for searches run side by side.
+    ``signature``: the run's (``intersad.run.run_signature``), stored in the checkpoint; a resume
+    refuses a checkpoint of another run.
     """
     pool = ScorePool(1) if pool is None else pool
     shape = (int(horizon), int(action_dim))
@@ -125,11 +128,12 @@ def search_probe(
     settings = {"initial": schedule.initial, "population": schedule.population, "elites": schedule.elites,
                 "mutation_std": float(schedule.mutation_std), "seed": int(seed)}
     if path is not None and path.exists():
-        try:
-            state = torch.load(path, weights_only=True)
-        except Exception as e:  # truncated or corrupt
-            raise ConfigError(f"{path}: unreadable search checkpoint ({str(e).splitlines()[0] if str(e) else e!r}); "
-                              f"delete it to search again") from e
+        state = load_data(path, "delete it to search again")
+        if not isinstance(state, dict) or "candidates" not in state:
+            raise ConfigError(f"{path}: not a search checkpoint; delete it to search again")
+        if signature is not None and state.get("signature") != signature:
+            raise ConfigError(f"{path}: a search checkpoint of another run (run signature {state.get('signature')}, "
+                              f"this run's {signature}): it was copied in from elsewhere; delete it to search again")
         if tuple(state["candidates"].shape[1:]) != shape:
             raise ConfigError(f"search checkpoint {path} holds probes of shape {tuple(state['candidates'].shape[1:])}, "
                              f"this run searches {shape}")
@@ -145,7 +149,7 @@ def search_probe(
     def save():
         if path is not None:
             atomic_save({"candidates": candidates, "scores": scores, "generation": generation,
-                         "rng": generator.get_state(), "settings": settings}, path)
+                         "rng": generator.get_state(), "settings": settings, "signature": signature}, path)
 
     total = schedule.initial + schedule.generations * schedule.population
     bar = tqdm(total=total, initial=len(scores), desc=name, disable=not progress, dynamic_ncols=True,

@@ -33,6 +33,9 @@ class OpenLoopSequence(TensorDictModuleBase):
         self.in_keys = [keys.STEP_COUNT]
         self.out_keys = [keys.ACTION]
         self.register_buffer("actions", actions.clone())
+        # how a checkpoint rebuilds it (components.registry.PROBES) before loading the sequence
+        self.build_spec = {"part": "probe", "value": "open_loop",
+                           "context": {"horizon": actions.shape[0], "action_dim": actions.shape[1]}}
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         step = tensordict.get(keys.STEP_COUNT)[..., 0]

@@ -8,9 +8,14 @@ and must not transform it (no normalisation, no reward shaping).
 
 from __future__ import annotations
 
+from pathlib import Path
+
 import torch
+from tensordict import TensorDict
 from torchrl.data import LazyMemmapStorage, TensorDictReplayBuffer
 from torchrl.envs import DeviceCastTransform
+
+from intersad.config import ConfigError
 
 
 def make_trajectory_buffer(
@@ -34,12 +39,11 @@ def make_trajectory_buffer(
     own, not torch's global one, so a run's samples do not depend on what else draws in the
     process (the members of a population, ``intersad.population``).
 
-    Persistence for resuming a run is torchrl's own: ``buffer.dumps(path)`` writes storage,
-    writer and sampler state; ``make_trajectory_buffer(...).loads(path)`` restores them. With
-    ``scratch_dir=path / "storage"`` the dump is zero-copy, and a fresh buffer with that same
-    ``scratch_dir`` loads ``path`` in place. Any other dump copies the whole pre-allocated
-    storage, ``capacity`` trajectories whether filled or not (at the paper's 1e6, gigabytes
-    per dump): checkpoint a large buffer the zero-copy way.
+    Persistence for resuming a run: ``replay_state`` / ``load_replay_state`` (what a checkpoint
+    keeps), with the trajectories read in place from a storage at ``scratch_dir=path / "storage"``
+    whose metadata torchrl's ``buffer.storage.dumps(path / "storage")`` wrote (zero-copy). A storage
+    anywhere else would be copied whole, ``capacity`` trajectories whether filled or not (at the
+    paper's 1e6, gigabytes per dump): checkpoint a large buffer the zero-copy way.
     """
     storage = LazyMemmapStorage(int(capacity), scratch_dir=scratch_dir, auto_cleanup=auto_cleanup)
     generator = None if seed is None else torch.Generator().manual_seed(int(seed))
@@ -59,21 +63,37 @@ def replay_state(buffer: TensorDictReplayBuffer, with_data: bool) -> dict:
     does not wrap. A buffer that can wrap before the run ends must be saved ``with_data``.
     """
     n = len(buffer)
-    data = buffer.storage.get(torch.arange(n)).clone() if with_data and n else None
+    data = None
+    if with_data and n:  # plain tensors (a checkpoint is loaded with weights_only=True, which takes no TensorDict)
+        stored = buffer.storage.get(torch.arange(n))
+        data = {"tensors": stored.clone().to_dict(), "batch_size": list(stored.batch_size)}
     generator = getattr(buffer, "generator", None)
     return {"len": n, "writer": buffer.writer.state_dict(), "data": data, "with_data": with_data,
             "generator": None if generator is None else generator.get_state()}
 
 
 def load_replay_state(buffer: TensorDictReplayBuffer, state: dict, dump_dir=None) -> None:
-    """Put ``buffer`` back where ``replay_state`` found it (reading ``dump_dir`` in place if no data was saved)."""
+    """Put ``buffer`` back where ``replay_state`` found it (reading ``dump_dir``'s storage in place if
+    no data was saved).
+
+    Only the storage is read from disk, and only as tensors: torchrl's ``ReplayBuffer.loads`` would
+    also unpickle the dump's ``prefetch.pkl`` (code, in a crafted directory) and install a new
+    generator of the dump's, which may be newer than the checkpoint (a kill between the two writes)."""
     if state["data"] is not None:
-        buffer.storage.set(torch.arange(state["len"]), state["data"])
+        data = state["data"]
+        buffer.storage.set(torch.arange(state["len"]), TensorDict(data["tensors"], batch_size=data["batch_size"]))
     elif state["len"]:
-        buffer.loads(dump_dir)
-    # The on-disk dump may be newer than the checkpoint (a kill between the two writes): the
-    # checkpoint's length and cursor are the truth; slots past them are ignored and rewritten.
+        storage = Path(dump_dir) / "storage"
+        try:
+            TensorDict.load_memmap(storage, allow_pickle=False)  # refuses a pickled field before torchrl reads it
+        except Exception as e:
+            raise ConfigError(f"{storage}: the replay storage this checkpoint reads in place is missing or damaged "
+                             f"({str(e).splitlines()[0] if str(e) else type(e).__name__})") from e
+        buffer.storage.loads(storage)
+    # The on-disk storage may be newer than the checkpoint: the checkpoint's length and cursor are
+    # the truth; slots past them are ignored and rewritten.
     buffer.storage._len = state["len"]
     buffer.writer.load_state_dict(state["writer"])
     if state.get("generator") is not None:
         buffer.generator.set_state(state["generator"])
+        buffer.set_rng(buffer.generator)  # the generator the buffer samples with is the one restored

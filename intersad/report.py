@@ -5,7 +5,9 @@ It must not compute results: it formats what ``intersad.evaluation.evaluate`` me
 
 from __future__ import annotations
 
+import hashlib
 import json
+import re
 import textwrap
 from pathlib import Path
 
@@ -24,6 +26,25 @@ def write_json(path: str | Path, payload: dict) -> None:
     tmp = path.with_suffix(".tmp")
     tmp.write_text(json.dumps(payload, indent=2, default=float))
     tmp.replace(path)
+
+
+def file_suffixes(tags: list[dict]) -> list[str]:
+    """A file-name suffix per section's tags (``{"defect": "thick_cheetah", "obs_noise": 0.02}`` ->
+    ``_defectthick_cheetah_obs_noise0.02``): a defect is named by its name (an edit list by
+    ``edits``), made safe for a file name; suffixes that would collide get a stable short hash of
+    their tags."""
+
+    def part(value) -> str:
+        if isinstance(value, dict) and isinstance(value.get("name"), str):
+            value = value["name"]
+        elif isinstance(value, (dict, list, tuple)):
+            value = "edits"
+        return re.sub(r"[^A-Za-z0-9._-]+", "_", str(value)).strip("_") or "_"
+
+    suffixes = ["".join(f"_{k}{part(v)}" for k, v in t.items()) for t in tags]
+    return [s if suffixes.count(s) == 1 else
+            f"{s}_{hashlib.sha1(json.dumps(t, sort_keys=True, default=str).encode()).hexdigest()[:8]}"
+            for s, t in zip(suffixes, tags)]
 
 
 def markdown_table(methods: dict, title: str | None = None) -> str:

@@ -7,6 +7,8 @@ user's recipe can swap any of them. One ``Run`` per process.
 
 from __future__ import annotations
 
+import fcntl
+import hashlib
 import json
 import logging
 import os
@@ -23,7 +25,7 @@ from intersad import config, report
 from intersad.checkpoint import Checkpointer
 from intersad.config import ConfigError
 from intersad.probe_search import SearchResult, SearchSchedule, search_probe
-from intersad.tracking import ThreadSafeLogger, make_logger, metric_path
+from intersad.tracking import ThreadSafeLogger, make_logger, metric_path, rewind
 from intersad.training import Member, TrainSchedule, train_population
 
 
@@ -62,14 +64,15 @@ def slug(name: str) -> str:
 # is refused.
 RESUME_FREE = ("seed", "train.seeds", "train.population", "run_dir", "progress", "torch_threads", "logger",
                "train.candidates", "train.snapshot_every",
-               "replay.scratch_dir", "train.checkpoint_every", "train.log_every", "baselines.ddpg_checkpoint_every",
+               "train.checkpoint_every", "train.log_every", "baselines.ddpg_checkpoint_every",
                "test.num_systems", "test.anomaly_ratio", "test.repeats", "test.seed", "test.defects", "test.detector",
                "baselines.random", "baselines.paper_loop", "baselines.ddpg", "baselines.ablations", "baselines.rra",
                "baselines.rra_rounds", "baselines.search", "test.obs_noise", "test.embedding", "baselines.detectors",
                "baselines.ddpg_detector",
                # the search's final pick is recomputed from its checkpointed candidates on every run
                "search.finalists", "proxy.validation",
-               "workers", "ray")  # where the search's candidates are scored, not what they score
+               "workers", "ray",  # where the search's candidates are scored, not what they score
+               "env.nthread")  # the fast backend's threads: the same trajectories on any number
 
 
 def _member_part(seed: int | None, candidate: int = 0) -> str:
@@ -93,6 +96,13 @@ def config_changes(old: dict, new: dict, free=RESUME_FREE) -> list[str]:
             if a.get(k, unset) != b.get(k, unset) and not any(k == f or k.startswith(f + ".") for f in free)]
 
 
+def run_signature(config: dict, free=RESUME_FREE) -> str:
+    """A hash of the settings a resume may not change (all but ``free``): stored in every checkpoint
+    file of a run, so that a file copied in from another run is refused."""
+    kept = {k: v for k, v in _flatten(config) if not any(k == f or k.startswith(f + ".") for f in free)}
+    return hashlib.sha1(json.dumps(kept, sort_keys=True, default=str).encode()).hexdigest()[:16]
+
+
 def training_seeds(seeds, base: int = 0) -> list[int]:
     """``train.seeds``: a count ``k`` (the seeds ``base .. base + k - 1``) or an explicit list of seeds."""
     problem = config.seeds(seeds)
@@ -110,6 +120,32 @@ def candidate_seed(seed: int, candidate: int) -> int:
     return int(np.random.SeedSequence([seed, candidate]).generate_state(1)[0])
 
 
+_LOCKS: dict[Path, object] = {}  # run directory -> this process's open lock file
+
+
+def lock_run_dir(directory: Path):
+    """Hold ``directory/run.lock`` (``fcntl.flock``) for this process's life: a run of another process
+    on the same directory is refused, naming the holder. The lock dies with its process, so a
+    killed run's is taken over by the next run at once."""
+    key = directory.resolve()
+    if key in _LOCKS:  # this process's own, e.g. a recipe's main called twice
+        return _LOCKS[key]
+    handle = open(directory / "run.lock", "a+")
+    try:
+        fcntl.flock(handle, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        handle.seek(0)
+        holder = handle.read().strip() or "another process"
+        handle.close()
+        raise ConfigError(f"run_dir={directory}: in use by {holder}; wait for it to end, or use another run_dir")
+    handle.seek(0)
+    handle.truncate()
+    handle.write(f"process {os.getpid()} on {os.uname().nodename}\n")
+    handle.flush()
+    _LOCKS[key] = handle
+    return handle
+
+
 class Run:
     """The run directory and everything written to it.
 
@@ -125,8 +161,10 @@ class Run:
         self.kind = kind
         self.dir = Path(cfg.run_dir)
         self.config = OmegaConf.to_container(cfg, resolve=True)
-        self._check_resume()
+        self.signature = run_signature(self.config)
         self.dir.mkdir(parents=True, exist_ok=True)
+        self._lock = lock_run_dir(self.dir)  # held until this process ends
+        self._check_resume()
         torch.manual_seed(cfg.seed)
         # InterSAD's networks are small: one intra-op thread is fastest, and on a busy machine a
         # second thread that spins waiting for a core makes every LSTM call ~5x slower.
@@ -159,7 +197,7 @@ class Run:
         directory = self._seed_dir(self.dir / "checkpoints", name, seed, candidate)
         if not (directory / "config.json").exists():
             report.write_json(directory / "config.json", self.config)
-        return Checkpointer(directory, body=self.kind, config=self.config)
+        return Checkpointer(directory, body=self.kind, config=self.config, signature=self.signature)
 
     @staticmethod
     def _seed_dir(base: Path, name: str, seed: int | None, candidate: int = 0) -> Path:
@@ -208,7 +246,7 @@ class Run:
         def population(seeds):
             directory = self._seed_dir(self.dir / "checkpoints", variant.name, None)
             return Checkpointer(directory / f"population_seeds{'-'.join(map(str, seeds))}", body=self.kind,
-                                config=self.config)
+                                config=self.config, signature=self.signature)
 
         if not population(members).exists():  # an interrupted population resumes whole
             for seed, m in list(members.items()):
@@ -232,7 +270,7 @@ class Run:
             validators=validators, seed=self.cfg.seed if seed is None else seed,
             checkpoint=checkpointer.directory / "search.pt",
             logger=self.logger, name=metric_path(name, None if seed is None else f"seed{seed}"), progress=self.progress,
-            pool=pool, position=position,
+            pool=pool, position=position, signature=self.signature,
         )
         checkpointer.save(iteration=len(result.history) - 1, modules={"policy": result.probe}, optimizers={}, done=True,
                           extra={"sensitivity": result.score, "history": result.history, "detector": result.detector})
@@ -274,8 +312,8 @@ class Run:
         """
         payload = {**payload, "config": self.config}
         report.write_json(self.dir / "results.json", payload)
-        for tags, results in sections:
-            suffix = "".join(f"_{k}{v}" for k, v in tags.items())
+        # file names from each defect's name, never its repr (a "/" or braces in it would break the path)
+        for (tags, results), suffix in zip(sections, report.file_suffixes([t for t, _ in sections])):
             heading = title + "".join(f", {k}={v}" for k, v in tags.items())
             summaries = {name: r["summary"] for name, r in results.items()}
             print("\n" + report.markdown_table(summaries, heading))
@@ -290,6 +328,7 @@ class Run:
                 report.plot_embedding(r["features"], r["labels"], self.dir / f"pca_{slug(name)}{suffix}.png",
                                       f"{name}: features of the first test fleet{heading[len(title):]}")
             if self.logger is not None:
+                rewind(self.logger, f"eval{suffix}", -1)  # a rerun of a finished run logs its table once, not again
                 for name, s in summaries.items():
                     for key, value in s.items():
                         self.logger.log_scalar(metric_path(f"eval{suffix}", name, key), value, step=0)

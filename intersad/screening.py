@@ -26,13 +26,22 @@ def ranks(scores: np.ndarray) -> np.ndarray:
     return np.searchsorted(descending, -np.asarray(scores, dtype=float), side="left") + 1
 
 
+def csv_cell(value):
+    """``value`` safe to open in a spreadsheet: text starting with ``= + - @`` (or a tab or carriage
+    return) would run as a formula, so it is prefixed with ``'`` (OWASP's CSV-injection rule)."""
+    if isinstance(value, str) and value.startswith(("=", "+", "-", "@", "\t", "\r")):
+        return "'" + value
+    return value
+
+
 def screen(fleet, method: Method, out_dir: str | Path, *, names: Sequence[str] | None = None,
-           labels: Sequence[bool] | None = None, seed: int = 0, top_k: int = 10) -> dict:
+           labels: Sequence[bool | None] | None = None, seed: int = 0, top_k: int = 10) -> dict:
     """Probe and rank every system of ``fleet`` (all of them in one probing batch) with ``method``.
 
-    Writes ``out_dir/scores.csv`` (sorted by rank, with a ``label`` column if ``labels`` are given)
-    and ``out_dir/ranking.png``. Returns ``{"systems", "scores", "ranks", "unstable", "top",
-    "metrics"}``; ``metrics`` (ROC-AUC, AP, precision@n) is None without labels or with one class only.
+    Writes ``out_dir/scores.csv`` (sorted by rank, with a ``label`` column if ``labels`` are given,
+    empty for a system labelled None) and ``out_dir/ranking.png``. Returns ``{"systems", "scores",
+    "ranks", "unstable", "top", "metrics", "labelled"}``; ``metrics`` (ROC-AUC, AP, precision@n) are
+    over the ``labelled`` systems (those with a label), None without labels or with one class only.
     """
     n = fleet.num_systems
     if n < 2:
@@ -51,10 +60,11 @@ def screen(fleet, method: Method, out_dir: str | Path, *, names: Sequence[str] |
     unstable = np.zeros(n, dtype=bool)
     unstable[order] = unstable_systems(td)
     rank = ranks(scores_by_system)
-    labels = None if labels is None else np.asarray(labels, dtype=bool)
+    known = np.zeros(n, dtype=bool) if labels is None else np.array([x is not None for x in labels])
+    labels = None if labels is None else np.array([bool(x) for x in labels])  # an unlabelled one: False, not read
     metrics = None
-    if labels is not None and 0 < labels.sum() < n:
-        metrics = detection_metrics(labels, scores_by_system)
+    if labels is not None and 0 < labels[known].sum() < known.sum():
+        metrics = detection_metrics(labels[known], scores_by_system[known])
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -63,16 +73,16 @@ def screen(fleet, method: Method, out_dir: str | Path, *, names: Sequence[str] |
         w = csv.writer(f)
         w.writerow(["system", "score", "rank", "unstable"] + (["label"] if labels is not None else []))
         for i in by_rank:
-            w.writerow([names[i], f"{scores_by_system[i]:.6g}", int(rank[i]), int(unstable[i])]
-                       + ([int(labels[i])] if labels is not None else []))
+            w.writerow([csv_cell(names[i]), f"{scores_by_system[i]:.6g}", int(rank[i]), int(unstable[i])]
+                       + ([int(labels[i]) if known[i] else ""] if labels is not None else []))
     _plot_ranking(out / "ranking.png", scores_by_system[by_rank], unstable[by_rank],
-                  None if labels is None else labels[by_rank], metrics)
+                  None if labels is None else labels[by_rank], metrics, known[by_rank])
     top = [(names[i], float(scores_by_system[i]), int(rank[i])) for i in by_rank[:top_k]]
     return {"systems": names, "scores": scores_by_system, "ranks": rank, "unstable": unstable, "top": top,
-            "metrics": metrics}
+            "metrics": metrics, "labelled": int(known.sum())}
 
 
-def _plot_ranking(path: Path, scores: np.ndarray, unstable: np.ndarray, labels, metrics) -> None:
+def _plot_ranking(path: Path, scores: np.ndarray, unstable: np.ndarray, labels, metrics, known) -> None:
     import matplotlib
 
     matplotlib.use("Agg")
@@ -83,15 +93,19 @@ def _plot_ranking(path: Path, scores: np.ndarray, unstable: np.ndarray, labels, 
     if labels is None:
         ax.scatter(x, scores, s=8, c="tab:blue", label="system")
     else:
-        ax.scatter(x[~labels], scores[~labels], s=8, c="tab:blue", label="labelled normal")
-        ax.scatter(x[labels], scores[labels], s=24, marker="x", c="tab:red", label="labelled anomalous")
+        if not known.all():
+            ax.scatter(x[~known], scores[~known], s=8, c="tab:gray", label="unlabelled")
+        normal, anomalous = known & ~labels, known & labels
+        ax.scatter(x[normal], scores[normal], s=8, c="tab:blue", label="labelled normal")
+        ax.scatter(x[anomalous], scores[anomalous], s=24, marker="x", c="tab:red", label="labelled anomalous")
     if unstable.any():
         ax.scatter(x[unstable], scores[unstable], s=60, facecolors="none", edgecolors="k", label="unstable")
     ax.set_xlabel("rank (1 = most anomalous)")
     ax.set_ylabel("anomaly score")
     title = f"{len(scores)} systems screened"
     if metrics:
-        title += f": ROC-AUC {metrics['roc_auc']:.3f}, AP {metrics['ap']:.3f}"
+        over = "" if known.all() else f" over the {int(known.sum())} labelled"
+        title += f": ROC-AUC {metrics['roc_auc']:.3f}, AP {metrics['ap']:.3f}{over}"
     ax.set_title(title)
     ax.legend(loc="upper right", fontsize=8)
     fig.tight_layout()

@@ -12,7 +12,6 @@ are anomalous.
 
 from __future__ import annotations
 
-import math
 import os
 import shutil
 from contextlib import contextmanager
@@ -31,6 +30,7 @@ from tqdm import tqdm
 
 from intersad import keys
 from intersad.checkpoint import Checkpointer, atomic_save, replay_dump_dir
+from intersad.config import ConfigError, integer, number, shown
 from intersad.population import PopulationFleet, StackedModules, StackedPolicy
 from intersad.tracking import rewind
 
@@ -66,14 +66,15 @@ class TrainSchedule:
     snapshot_every: int = 0
 
     def __post_init__(self):
-        for name in ("iterations", "warmup", "checkpoint_every", "log_every", "select_every", "snapshot_every"):
-            value = getattr(self, name)
-            if not isinstance(value, int) or value < 0:
-                raise ValueError(f"TrainSchedule.{name} must be a non-negative int, got {value!r}")
-        for name in ("lr_model", "lr_policy", "grad_clip"):
-            value = getattr(self, name)
-            if not (isinstance(value, (int, float)) and value > 0 and math.isfinite(value)):
-                raise ValueError(f"TrainSchedule.{name} must be a positive float, got {value!r}")
+        # the recipes' config rules of these train.* keys (intersad.config.train_schedule): messages
+        # name the key as typed on the command line
+        rules = {**{name: integer(min=0) for name in ("iterations", "warmup", "checkpoint_every", "log_every",
+                                                     "select_every", "snapshot_every")},
+                 **{name: number(min=0, open_min=True) for name in ("lr_model", "lr_policy", "grad_clip")}}
+        for name, rule in rules.items():
+            problem = rule(getattr(self, name))
+            if problem:
+                raise ConfigError(f"train.{name}={shown(getattr(self, name))}: {problem}")
 
 
 def _loss_sum(loss_td: TensorDictBase) -> torch.Tensor:
@@ -391,8 +392,12 @@ class _Loop:
         if self.logger is None or not self.logs(iteration):
             return
         # the loop's mean seconds per phase since the last log, as torchrl's scripts log them (a
-        # population's with its first member's metrics: they are the whole population's)
-        rows = [timeit.todict(prefix=f"{self.members[0].name}/time"), *self.metrics]
+        # population's with its first member's metrics: they are the whole population's). Only the
+        # phases that ran: torchrl's timers are process-wide, and another loop's phase (an earlier
+        # variant's SEN) would be logged as 0 here or not, as the process had run it or not.
+        prefix = f"{self.members[0].name}/time"
+        ran = {key for key, total in timeit.todict(percall=False, prefix=prefix).items() if total > 0}
+        rows = [{k: v for k, v in timeit.todict(prefix=prefix).items() if k in ran}, *self.metrics]
         timeit.erase()
         for row in rows:
             for key, value in row.items():
@@ -419,7 +424,7 @@ class _Loop:
         if self.K == 1:
             atomic_save(snapshots[0], self.checkpointer.path)
             return
-        atomic_save({**snapshots[0], "modules": {}, "state_dicts": {}, "members": snapshots}, self.checkpointer.path)
+        atomic_save({**snapshots[0], "builds": {}, "state_dicts": {}, "members": snapshots}, self.checkpointer.path)
         if last:
             _write_members(self.members, snapshots, self.checkpointer)
 

@@ -52,7 +52,7 @@ RULES = {
     "detectability.radius": numbers(min_len=2, min=0), "detectability.gear": numbers(min_len=2, min=0),
 }
 # every task: quiet, CSV logs, one physics thread (a sweep runs one task per core)
-COMMON = ("progress=false", "logger.backend=csv", "+env.nthread=1")
+COMMON = ("progress=false", "logger.backend=csv", "env.nthread=1")
 
 
 def _list(values) -> str:
@@ -127,20 +127,23 @@ def snapshot_points(cfg, task: Task) -> list[dict]:
     points = []
     for name in names:
         for seed_dir in sorted((task.run_dir / "checkpoints" / slug(name)).glob("seed*")):
-            modules = load_checkpoint(seed_dir / "checkpoint.pt")["modules"]
+            state = load_checkpoint(seed_dir / "checkpoint.pt")
+            modules = registry.restore(state)
+            policy, encoder = modules["policy"], modules["model_loss.encoder"]
+            prefix = state["builds"]["model_loss.encoder"]["weights"]  # where its weights lie in the loss's
             for path in sorted((seed_dir / "snapshots").glob("*.pt")):
                 key = f"{name}|{seed_dir.name}|{path.stem}"
                 if key not in cache:
                     snapshot = torch.load(path, weights_only=True)
-                    modules["policy"].load_state_dict(snapshot["policy"])
-                    modules["model_loss"].load_state_dict(snapshot["model_loss"])
-                    method = Method(name, modules["policy"], detector, test["feature"])
+                    policy.load_state_dict(snapshot["policy"])
+                    encoder.load_state_dict({k.removeprefix(prefix): v for k, v in snapshot["model_loss"].items()
+                                             if k.startswith(prefix)})
+                    method = Method(name, policy, detector, test["feature"])
                     entry = evaluate([method], test_fleet, repeats=cfg.snapshots.repeats, seed=test["seed"],
                                      progress=False)[name]["summary"]
                     cache[key] = {k: entry[k] for k in ("roc_auc_mean", "roc_auc_std", "ap_mean")}
                     if cfg.figure == "rq2":
-                        encoder = modules["model_loss"].encoder
-                        cache[key]["spread"] = embedding_spread(normal, modules["policy"], encoder)
+                        cache[key]["spread"] = embedding_spread(normal, policy, encoder)
                     cache_path.write_text(json.dumps(cache))
                 points.append({"panel": "", "x": int(path.stem), "method": name, **cache[key], "task": seed_dir.name})
     return points

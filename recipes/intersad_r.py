@@ -25,18 +25,21 @@ from components.registry import build, rule
 from components.rra import RRA, env_pull
 from intersad import keys
 from intersad.config import (
-    SEARCH_RULES,
     ConfigError,
     batch_fits_fleet,
     boolean,
+    checked_overrides,
     choice,
     enough_test_anomalies,
     integer,
+    memory_fits,
     number,
     numbers,
     one_line_errors,
     recipe_rules,
+    search_schedule,
     subset,
+    train_schedule,
     validate,
 )
 from intersad.evaluation import Method, evaluate, random_probing, tables
@@ -54,7 +57,7 @@ RULES = {
     "model.reward_hidden": integer(min=1), "sen.form": choice(*SEN_FORMS), "sen.target": choice("reward", "embedding"),
     "sen.relative_eps": number(min=0, open_min=True), "sen.relative_floor": number(min=0),
     "baselines.random": boolean, "baselines.rra": boolean, "baselines.rra_rounds": integer(min=1),
-    "baselines.ablations": subset("sen"), "baselines.search": boolean, **SEARCH_RULES,
+    "baselines.ablations": subset("sen"), "baselines.search": boolean,
 }
 
 
@@ -65,10 +68,13 @@ def env_part_known(cfg):  # the part the env kind reads: its user simulator, or 
         return f"{key}={OmegaConf.select(cfg, key)}: {problem}"
 
 
-CHECKS = (enough_test_anomalies, batch_fits_fleet, env_part_known)
+CHECKS = (enough_test_anomalies, batch_fits_fleet, env_part_known, search_schedule, train_schedule,
+          memory_fits(lambda cfg: registry.system_sizes(cfg.env)))
+CONFIG = dict(config_path="config/intersad_r", config_name="config")
 
 
-@hydra.main(config_path="config/intersad_r", config_name="config", version_base=None)
+@checked_overrides(**CONFIG, rules=RULES)
+@hydra.main(**CONFIG, version_base=None)
 @one_line_errors
 def main(cfg: DictConfig) -> None:
     validate(cfg, RULES, CHECKS)

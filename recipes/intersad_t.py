@@ -11,28 +11,32 @@ component by changing the line that builds it.
 
 import hydra
 import torch
-from omegaconf import DictConfig, OmegaConf
+from omegaconf import DictConfig, ListConfig, OmegaConf
 
 from components import registry
 from components.registry import build, rule
 from intersad.body_contract import MASS_MODES, RESETS
 from intersad.config import (
-    SEARCH_RULES,
     ConfigError,
     batch_fits_fleet,
     body_files,
     boolean,
+    checked_overrides,
     choice,
     enough_test_anomalies,
     integer,
     interval,
+    memory_fits,
     number,
     numbers,
     one_line_errors,
     optional,
     recipe_rules,
+    search_schedule,
+    shown,
     subset,
     text,
+    train_schedule,
     validate,
 )
 from intersad.ddpg import train_ddpg
@@ -63,11 +67,12 @@ FEATURES = ("response", "state", "trajectory")  # no embedding: InterSAD-T's pro
 RULES = {
     **recipe_rules(features=FEATURES), **registry.part_rules(), "env.body": registry.body_rule,
     "env.mass": choice(*MASS_MODES), "env.reset": choice(*RESETS), "env.backend": choice(*BACKENDS),
+    "env.nthread": optional(integer(min=1)),
     "env.horizon": integer(min=1), "env.tolerance": number(min=0, max=1, open_max=True),
     "test.obs_noise": optional(numbers(min_len=1, min=0)), "test.embedding": boolean,
     "env.obs_noise": number(min=0), "env.control_timestep": optional(number(min=0, open_min=True)),
     "train.anomaly_ratio": number(min=0, max=1, open_max=True),
-    **SEARCH_RULES, "search.finalists": integer(min=0), "proxy.validation": integer(min=0),
+    "proxy.validation": integer(min=0),
     "proxy.num_normal": integer(min=2), "proxy.per_group": integer(min=1), "proxy.draws": integer(min=1),
     **{f"proxy.{kind}": optional(interval) for kind in KINDS},
     "proxy.detectors": rule("detector", many=True), "proxy.surrogates": surrogates, "proxy.seed_offset": integer(min=0),
@@ -78,12 +83,30 @@ RULES = {
     "baselines.ddpg_iterations": integer(min=1),
     "baselines.ddpg_updates": integer(min=0), "baselines.ddpg_checkpoint_every": integer(min=1),
 }
-CHECKS = (enough_test_anomalies, batch_fits_fleet)
+def distinct_test_defects(cfg):
+    """Each of ``test.defects`` has a table and files of its own, named by the defect: two of one name are refused."""
+    if cfg.test.defects is None:
+        return None
+    if not isinstance(cfg.test.defects, ListConfig):
+        return f"test.defects={cfg.test.defects}: must be a list of defects, or null (env.defect)"
+    defects, seen = OmegaConf.to_container(cfg.test.defects), {}
+    for i, defect in enumerate(defects):
+        name = defect.get("name") if isinstance(defect, dict) else defect if isinstance(defect, str) else None
+        key = name if name is not None else repr(defect)  # an unnamed list of edits: its edits
+        if key in seen:
+            return (f"test.defects={shown(defects)}: entries {seen[key]} and {i} are both "
+                    f"{name or 'the same list of edits'}; give each its own name ({{name: ..., edits: [...]}})")
+        seen[key] = i
 
+
+CHECKS = (enough_test_anomalies, batch_fits_fleet, search_schedule, train_schedule, distinct_test_defects,
+          memory_fits(lambda cfg: registry.system_sizes(cfg.env)))
+CONFIG = dict(config_path="config/intersad_t", config_name="config")
 
 
 @body_files  # body=path/to/robot.xml
-@hydra.main(config_path="config/intersad_t", config_name="config", version_base=None)
+@checked_overrides(**CONFIG, rules=RULES, hints={"body": "or path/to/robot.xml"})
+@hydra.main(**CONFIG, version_base=None)
 @one_line_errors
 def main(cfg: DictConfig) -> None:
     validate(cfg, RULES, CHECKS)

@@ -15,14 +15,24 @@ was started in. A bad checkpoint or option prints one line (``error: ...``) and 
 """
 
 import argparse
+import functools
+import importlib.util
 from pathlib import Path
 
 from omegaconf import OmegaConf
 
 from components import registry
-from components.cli import checkpoint_method
+from components.cli import checkpoint_method, detector_option
 from intersad.checkpoint import load_checkpoint
-from intersad.config import ConfigError, one_line_errors
+from intersad.config import (
+    ArgumentParser,
+    ConfigError,
+    human_bytes,
+    one_line_errors,
+    physical_memory,
+    system_bytes,
+)
+from intersad.features import FEATURE_KINDS
 from intersad.screening import screen
 
 
@@ -43,9 +53,39 @@ def resolve_paths(config: dict, base: Path | None) -> dict:
     return config
 
 
+def _setting(config: dict, item: str):
+    """``--set KEY=VALUE`` as a config to merge, checked by the rule of KEY in the recipe that wrote ``config``."""
+    key, sep, _ = item.partition("=")
+    try:
+        setting = OmegaConf.from_dotlist([item])
+    except Exception as e:  # a malformed KEY=VALUE
+        raise ConfigError(f"--set {item}: {' '.join(str(e).split())}") from e
+    node = config
+    for part in key.split("."):
+        if not sep or not isinstance(node, dict) or part not in node:
+            raise ConfigError(f"--set {item}: no key {key} in the checkpoint's config (--set KEY=VALUE)")
+        node = node[part]
+    rules = _rules("intersad_t" if "body" in config else "intersad_r")  # InterSAD-T's configs have a body section
+    owner = max((k for k in rules if key == k or key.startswith(k + ".")), key=len, default=None)
+    if owner is not None:  # the value its rule reads, e.g. the whole policy for --set policy.name=...
+        value = OmegaConf.select(OmegaConf.merge(config, setting), owner)
+        problem = rules[owner](OmegaConf.to_container(value) if OmegaConf.is_config(value) else value)
+        if problem:
+            raise ConfigError(f"--set {item}: {problem}")
+    return setting
+
+
+@functools.cache
+def _rules(recipe: str) -> dict:
+    spec = importlib.util.spec_from_file_location(f"_{recipe}_rules", Path(__file__).with_name(f"{recipe}.py"))
+    module = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(module)
+    return module.RULES
+
+
 @one_line_errors
 def main(argv=None) -> dict:
-    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser = ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("checkpoint")
     parser.add_argument("--systems", type=int, default=1000)
     parser.add_argument("--anomaly-ratio", type=float, default=None, help="default: the run's test ratio")
@@ -62,23 +102,34 @@ def main(argv=None) -> dict:
         parser.error(f"--anomaly-ratio={args.anomaly_ratio}: must be in (0, 1) (ROC-AUC needs both classes)")
     if args.systems < 2:
         parser.error(f"--systems={args.systems}: must be >= 2")
+    if args.feature is not None and args.feature not in FEATURE_KINDS:
+        parser.error(f"--feature={args.feature}: must be one of {list(FEATURE_KINDS)}")
+    detector = detector_option(args.detector)
+    if args.out is not None and Path(args.out).exists() and not Path(args.out).is_dir():
+        parser.error(f"--out={args.out}: a file, not a directory (scores.csv and ranking.png go in it)")
 
     state = load_checkpoint(args.checkpoint)
     config = resolve_paths(state["config"], started_in(Path(args.checkpoint), state["config"].get("run_dir", "")))
-    try:
-        config = OmegaConf.to_container(OmegaConf.merge(config, OmegaConf.from_dotlist(args.set)))
-    except Exception as e:  # a malformed KEY=VALUE
-        raise ConfigError(f"--set {args.set}: {' '.join(str(e).split())}") from e
+    config = OmegaConf.to_container(OmegaConf.merge(config, *(_setting(config, item) for item in args.set)))
     ratio = config["test"]["anomaly_ratio"] if args.anomaly_ratio is None else args.anomaly_ratio
+    obs, act, physics = registry.system_sizes(config["env"])
+    need, have = args.systems * system_bytes(config["env"]["horizon"], obs, act, physics), physical_memory()
+    if need > have:
+        parser.error(f"--systems={args.systems}: the fleet would hold at least {human_bytes(need)} in memory, more "
+                     f"than this machine's {human_bytes(have)}")
+    if args.feature:
+        config["test"]["feature"] = args.feature
+    method = checkpoint_method({**state, "config": config}, detector)
+    if method.feature == "embedding" and method.encoder is None:
+        parser.error(f"--feature={method.feature}: this checkpoint's probe has no encoder (a searched probe); "
+                     f"use response, state, trajectory or reward")
     try:
         fleet = registry.make_systems(config["env"], num_systems=args.systems, anomaly_ratio=ratio, seed=args.seed,
                                       strength=config.get("anomaly", {}).get("strengths", [None])[0])
     except FileNotFoundError as e:  # a model file of the user simulator
         raise ConfigError(f"env.weights_dir={config['env'].get('weights_dir')}: {e}") from e
     out = Path(args.checkpoint).parent / "scores" if args.out is None else Path(args.out)
-    if args.feature:
-        config["test"]["feature"] = args.feature
-    found = screen(fleet, checkpoint_method({**state, "config": config}, args.detector), out,
+    found = screen(fleet, method, out,
                    labels=fleet.labels.numpy(), seed=args.seed)
     print(f"{state['body']}: {args.systems} systems, checkpoint at iteration {state['iteration']}; wrote {out}/")
     if found["metrics"] is None:

@@ -12,7 +12,13 @@ The N-th time the process reaches POINT, it dies:
 - ``replace``: just before a file is renamed into place (a checkpoint, a search state, a
   ``config.json``): everything of that write is on disk except the rename;
 - ``save``: half-way through writing a ``torch.save`` file (a truncated temporary file is left);
-- ``dump``: right after the replay buffer's storage metadata is dumped, before its checkpoint.
+- ``dump``: right after the replay buffer's storage metadata is dumped, before its checkpoint;
+- ``log``: as a scalar is written to a CSV log (torchrl's ``CSVExperiment.add_scalar``);
+- ``hold``: not a kill: the process waits, as the probe search hands its N-th batch to be scored,
+  until the file named by ``INTERSAD_RELEASE`` exists (a run caught mid-way, holding its directory).
+
+``python tests/faults.py trace 0 RECIPE ...`` kills nothing and prints every point's calls, numbered
+(``fault-trace: replace#3 .../checkpoint.pt``), to choose kill points from.
 
 Used by ``tests/test_reliability.py``; nothing here is imported by the package.
 """
@@ -22,6 +28,7 @@ import os
 import runpy
 import signal
 import sys
+import time
 
 
 def _die():
@@ -29,12 +36,16 @@ def _die():
     os.kill(os.getpid(), signal.SIGKILL)
 
 
-def _on_call(owner, name: str, n: int, after: bool = False) -> None:
+def _on_call(owner, name: str, n: int, after: bool = False, point: str | None = None) -> None:
     original, calls = getattr(owner, name), [0]
 
     def wrapper(*args, **kwargs):
         calls[0] += 1
         call = calls[0]  # this call's number, whatever other threads count meanwhile
+        if point is not None:  # tracing
+            detail = next((str(a) for a in args[1:2] if isinstance(a, (str, os.PathLike))), "")
+            print(f"fault-trace: {point}#{call} {detail}", file=sys.stderr, flush=True)
+            return original(*args, **kwargs)
         if call == n and not after:
             _die()
         out = original(*args, **kwargs)
@@ -68,31 +79,55 @@ def _half_save(n: int) -> None:
     torch.save = save
 
 
-def install(point: str, n: int) -> None:
+POINTS = ("step", "objective", "submit", "probe", "replace", "dump", "log")
+
+
+def install(point: str, n: int, trace: bool = False) -> None:
+    if point == "trace":
+        for p in POINTS:
+            install(p, 0, trace=True)
+        return
+    kw = {"point": point} if trace else {}
     if point == "step":
         import torch
 
-        _on_call(torch.optim.Adam, "step", n, after=True)
+        _on_call(torch.optim.Adam, "step", n, after=True, **kw)
     elif point == "objective":
         from intersad.workers import ScorePool
 
-        _on_call(ScorePool, "score", n)
+        _on_call(ScorePool, "score", n, **kw)
     elif point == "submit":
         from concurrent.futures import ProcessPoolExecutor
 
-        _on_call(ProcessPoolExecutor, "submit", n, after=True)
+        _on_call(ProcessPoolExecutor, "submit", n, after=True, **kw)
     elif point == "probe":
         import intersad.evaluation
 
-        _on_call(intersad.evaluation, "probe", n)
+        _on_call(intersad.evaluation, "probe", n, **kw)
     elif point == "replace":
-        _on_call(os, "replace", n)
+        _on_call(os, "replace", n, **kw)
     elif point == "save":
         _half_save(n)
     elif point == "dump":
-        from torchrl.data import TensorDictReplayBuffer
+        from torchrl.data import LazyMemmapStorage
 
-        _on_call(TensorDictReplayBuffer, "dumps", n, after=True)
+        _on_call(LazyMemmapStorage, "dumps", n, after=True, **kw)
+    elif point == "hold":
+        from intersad.workers import ScorePool
+
+        original, calls = ScorePool.score, [0]
+
+        def score(*args, **kwargs):
+            calls[0] += 1
+            while calls[0] == n and not os.path.exists(os.environ["INTERSAD_RELEASE"]):
+                time.sleep(0.1)
+            return original(*args, **kwargs)
+
+        ScorePool.score = score
+    elif point == "log":
+        from torchrl.record.loggers.csv import CSVExperiment
+
+        _on_call(CSVExperiment, "add_scalar", n, **kw)
     else:
         raise SystemExit(f"unknown point {point!r}")
 

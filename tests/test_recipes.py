@@ -16,7 +16,7 @@ from components import registry
 from components.encoders import LSTMSeq, make_decoder, make_encoder
 from components.policies import make_policy
 from intersad import keys
-from intersad.checkpoint import BodyMismatchError, Checkpointer
+from intersad.checkpoint import BodyMismatchError, Checkpointer, load_checkpoint
 from intersad.losses import ReconstructionLoss, SENLoss
 from intersad.replay import make_trajectory_buffer
 from intersad.training import TrainSchedule, train
@@ -92,6 +92,10 @@ def test_intersad_r_smoke(tmp_path):
     for r in results["runs"]:
         check_summary(r["methods"], R_METHODS)
     assert (tmp_path / "roc_fake_click_ratio0.01.png").exists()
+    logs = {p: p.read_text() for p in (tmp_path / "logs").rglob("*.csv") if "/time/" not in str(p)}
+    assert any("/eval_fake_click_ratio0.01/" in str(p) for p in logs)
+    run_recipe("intersad_r.py", "preset=smoke", f"run_dir={tmp_path}")  # a rerun of a finished run: every log once
+    assert {p: p.read_text() for p in logs} == logs
 
 
 @pytest.mark.slow
@@ -117,9 +121,8 @@ def test_intersad_r_keeps_the_candidate_whose_reward_stands_out(tmp_path):
     run_recipe("intersad_r.py", *common, f"run_dir={tmp_path / 'plain'}")
 
     def policy(run, member):
-        state = torch.load(tmp_path / run / "checkpoints" / "intersad_r" / member / "checkpoint.pt",
-                           weights_only=False)
-        return dict(state["modules"]["policy"].state_dict())
+        return load_checkpoint(tmp_path / run / "checkpoints" / "intersad_r" / member / "checkpoint.pt")[
+            "state_dicts"]["policy"]
 
     first, second, plain = policy("two", "seed0"), policy("two", "seed0_candidate1"), policy("plain", "seed0")
     assert all(torch.equal(first[k], plain[k]) for k in plain)
@@ -145,7 +148,7 @@ def test_intersad_r_on_robots_adds_the_searched_probe(tmp_path):
         assert [p["seed"] for p in r["methods"]["InterSAD-R (search)"]["per_seed"]] == [0, 1]
     for seed in (0, 1):  # each seed's search checkpointed, so a rerun resumes it
         assert (tmp_path / "checkpoints" / "intersad_r_search" / f"seed{seed}" / "search.pt").exists()
-    state = torch.load(tmp_path / "checkpoints" / "intersad_r" / "seed0" / "checkpoint.pt", weights_only=False)
+    state = load_checkpoint(tmp_path / "checkpoints" / "intersad_r" / "seed0" / "checkpoint.pt")
     assert state["extra"]["selection"]["iteration"] in (5, 10, 15, 20)  # chosen by the signal-to-noise
 
 

@@ -30,8 +30,14 @@ ENV = {**os.environ, "PYTHONWARNINGS": "ignore"}
 # DDPG runs 8 iterations, so that it updates (from iteration 7, past its 1000 warm-up frames).
 SMALL_RUN = ["preset=smoke", "baselines.random=false", "baselines.ablations=[erm]", "test.repeats=2",
              "baselines.ddpg_iterations=8"]
-CRASH_RUNS = {"in-place replay": SMALL_RUN, "wrapping replay": [*SMALL_RUN, "replay.capacity=200"]}
-# (point, n): where each successive process of the interrupted run dies (tests/faults.py)
+# InterSAD-R and its w/o SEN ablation, each with a replay buffer read in place, two checkpoints each
+R_RUN = ["preset=smoke", "test.repeats=2"]
+# name -> (recipe, its arguments); the uninterrupted reference of each is run once per distinct pair
+CRASH_RUNS = {"in-place replay": ("intersad_t", SMALL_RUN),
+              "wrapping replay": ("intersad_t", [*SMALL_RUN, "replay.capacity=200"]),
+              "later checkpoints": ("intersad_t", SMALL_RUN), "InterSAD-R": ("intersad_r", R_RUN)}
+# (point, n): where each successive process of the interrupted run dies (tests/faults.py); the n-th
+# time that process reaches the point, counted from its own start (which resumes what came before)
 KILLS = {
     # the paper loop and its ablation take 35 optimiser steps each (5 warm-up iterations of 1, then
     # 2 per iteration), DDPG 10 per updating iteration: step#40 and step#15 die inside DDPG's updates
@@ -41,6 +47,15 @@ KILLS = {
     # its checkpoint at 10 still holds (from scratch: 5 warm-up iterations of 1 step, then 2 per iteration)
     "wrapping replay": [("objective", 3), ("save", 1), ("step", 27), ("step", 12), ("replace", 2), ("step", 40),
                         ("step", 5), ("probe", 5), ("probe", 1)],
+    # every kind of write of a checkpoint after the first: DDPG's third checkpoint before its rename
+    # (replace#8), its log of iteration 4; the paper loop's second checkpoint (iteration 20) after its
+    # replay storage is dumped (dump#2), before its rename (replace#10, the log rewinds counted), as
+    # its iteration is logged (log#5), half-written (save#2); the ablation's second before its rename
+    "later checkpoints": [("replace", 8), ("log", 6), ("dump", 2), ("replace", 10), ("log", 5), ("save", 2),
+                          ("replace", 13)],
+    # InterSAD-R's second checkpoint after its storage dump, before its rename, as iteration 20 is
+    # logged, half-written; the ablation's second after its dump and before its rename; the evaluation
+    "InterSAD-R": [("dump", 2), ("replace", 8), ("log", 3), ("save", 1), ("dump", 3), ("replace", 6), ("probe", 2)],
 }
 
 
@@ -186,6 +201,34 @@ def test_a_truncated_or_foreign_checkpoint_is_one_line_naming_the_path(tmp_path)
     assert proc.returncode == 2 and proc.stderr.strip().splitlines()[-1].startswith(f"error: {bad}: not an InterSAD")
 
 
+def test_a_checkpoint_that_runs_code_is_refused_by_score_screen_and_a_resume_without_running_it(tmp_path, capsys):
+    from components.cli import main as intersad
+    from tests.test_checkpoint import RunsCode
+
+    marker = tmp_path / "ran"
+    evil = {"format": 2, "body": "cheetah", "config": {}, "builds": {}, "state_dicts": {}, "iteration": 0,
+            "payload": RunsCode(marker)}
+    checkpoint = tmp_path / "checkpoint.pt"
+    import torch
+
+    torch.save(evil, checkpoint)
+    score = _recipe("score")
+    commands = (lambda: score.main([str(checkpoint)]), lambda: intersad(["screen", str(checkpoint), str(tmp_path)]))
+    for command in commands:
+        with pytest.raises(SystemExit) as exit_:
+            command()
+        err = capsys.readouterr().err.strip().splitlines()
+        assert exit_.value.code == 2 and len(err) == 1 and "refused, it holds pickled Python objects" in err[0], err
+    # a resume: the run's search state swapped for the file (its config.json is the run's own)
+    run_dir, args = tmp_path / "run", ["preset=smoke", "baselines.ddpg=false", "baselines.paper_loop=false"]
+    proc = _run("intersad_t", *args, f"run_dir={run_dir}", faults=["objective", "1"])
+    assert proc.communicate(timeout=300) and proc.returncode == -9
+    torch.save(evil, run_dir / "checkpoints" / "intersad_t" / "seed0" / "search.pt")
+    line = _one_line_error_after_training(_run("intersad_t", *args, f"run_dir={run_dir}"))
+    assert "search.pt: refused, it holds pickled Python objects" in line, line
+    assert not marker.exists(), "loading a checkpoint ran the code pickled in it"
+
+
 # ---------------------------------------------------------------------------------------- crashes
 def _results(run_dir):
     payload = json.loads((run_dir / "results.json").read_text())
@@ -208,28 +251,34 @@ def _logs(run_dir):
 @pytest.fixture(scope="module")
 def finished_runs(tmp_path_factory):
     """The uninterrupted runs, started at once beside the interrupted ones the crash test drives."""
-    dirs = {name: tmp_path_factory.mktemp("uninterrupted") for name in CRASH_RUNS}
-    return {name: (dirs[name], _run("intersad_t", *CRASH_RUNS[name], f"run_dir={dirs[name]}")) for name in CRASH_RUNS}
+    started = {}
+    for recipe, args in CRASH_RUNS.values():
+        if (recipe, tuple(args)) not in started:
+            run_dir = tmp_path_factory.mktemp("uninterrupted")
+            started[recipe, tuple(args)] = run_dir, _run(recipe, *args, f"run_dir={run_dir}")
+    return {name: started[recipe, tuple(args)] for name, (recipe, args) in CRASH_RUNS.items()}
 
 
 def _finished(finished_runs, name):
     run_dir, proc = finished_runs[name]
-    _, err = proc.communicate(timeout=300)
-    assert proc.returncode == 0, err[-3000:]
+    if proc.returncode is None:
+        _, err = proc.communicate(timeout=300)
+        assert proc.returncode == 0, err[-3000:]
     return run_dir
 
 
 @pytest.mark.crash
 @pytest.mark.parametrize("name", list(CRASH_RUNS))
 def test_a_run_killed_at_any_instant_resumes_to_the_same_results(tmp_path, finished_runs, name):
+    recipe, args = CRASH_RUNS[name]
     killed = []
     for point, n in KILLS[name]:
-        proc = _run("intersad_t", *CRASH_RUNS[name], f"run_dir={tmp_path}", faults=[point, str(n)])
+        proc = _run(recipe, *args, f"run_dir={tmp_path}", faults=[point, str(n)])
         _, err = proc.communicate(timeout=300)
         assert proc.returncode in (-9, 0), err[-3000:]
         if proc.returncode == -9:
             killed.append(f"{point}#{n}")
-    proc = _run("intersad_t", *CRASH_RUNS[name], f"run_dir={tmp_path}")
+    proc = _run(recipe, *args, f"run_dir={tmp_path}")
     _, err = proc.communicate(timeout=300)
     assert proc.returncode == 0, err[-3000:]
     reference = _finished(finished_runs, name)
@@ -284,6 +333,25 @@ def test_a_resume_with_other_settings_is_refused_listing_them(finished_runs):
     run_dir = _finished(finished_runs, "in-place replay")
     line = _one_line_error_after_training(_run("intersad_t", *SMALL_RUN, f"run_dir={run_dir}", "model.hidden=64"))
     assert "model.hidden: 32 -> 64" in line and str(run_dir) in line, line
+
+
+@pytest.mark.crash
+def test_a_second_run_on_a_directory_in_use_is_refused_naming_the_first_which_runs_on_undisturbed(tmp_path,
+                                                                                                   finished_runs):
+    release = tmp_path.parent / f"{tmp_path.name}.release"  # the first run waits mid-search until it exists
+    first = _run("intersad_t", *SMALL_RUN, f"run_dir={tmp_path}", faults=["hold", "1"],
+                 env={**ENV, "INTERSAD_RELEASE": str(release)})
+    lock = tmp_path / "run.lock"
+    deadline = time.monotonic() + 120
+    while not (lock.is_file() and f"process {first.pid} " in lock.read_text()) and time.monotonic() < deadline:
+        time.sleep(0.2)
+    line = _one_line_error_after_training(_run("intersad_t", *SMALL_RUN, f"run_dir={tmp_path}"))
+    release.touch()
+    assert f"run_dir={tmp_path}: in use by process {first.pid} " in line, line
+    _, err = first.communicate(timeout=300)
+    assert first.returncode == 0, err[-3000:]
+    reference = _finished(finished_runs, "in-place replay")
+    assert _results(tmp_path) == _results(reference) and _logs(tmp_path) == _logs(reference)
 
 
 def _one_line_error_after_training(proc):

@@ -1,11 +1,15 @@
 """Trajectory buffer: one item per [T] trajectory, FIFO, persistence round trips (RAM and disk)."""
 
+import shutil
+from pathlib import Path
+
 import pytest
 import torch
 from tensordict import TensorDict
 
 from intersad import keys
-from intersad.replay import make_trajectory_buffer
+from intersad.config import ConfigError
+from intersad.replay import load_replay_state, make_trajectory_buffer, replay_state
 
 T, OBS = 4, 3
 
@@ -66,15 +70,59 @@ def test_persist_round_trip(tmp_path, on_disk):
     assert stored_ids(restored) == stored_ids(buffer) == [2, 3, 4, 5, 6, 7]
 
 
-def test_resume_in_place_from_a_zero_copy_checkpoint(tmp_path):
-    ckpt = tmp_path / "ckpt"
-    buffer = make_trajectory_buffer(capacity=8, scratch_dir=ckpt / "storage", batch_size=2)
+def _checkpointed(ckpt, seed=None):
+    """A buffer on disk at ``ckpt/storage`` and what a checkpoint keeps of it (its storage's metadata dumped)."""
+    buffer = make_trajectory_buffer(capacity=8, scratch_dir=ckpt / "storage", batch_size=2, seed=seed)
     buffer.extend(trajectories(5))
-    buffer.dumps(ckpt)
-    resumed = make_trajectory_buffer(capacity=8, scratch_dir=ckpt / "storage", batch_size=2)
-    resumed.loads(ckpt)
+    buffer.storage.dumps(ckpt / "storage")
+    return buffer, replay_state(buffer, with_data=False)
+
+
+def test_resume_in_place_from_a_zero_copy_checkpoint(tmp_path):
+    _, state = _checkpointed(tmp_path / "ckpt")
+    resumed = make_trajectory_buffer(capacity=8, scratch_dir=tmp_path / "ckpt" / "storage", batch_size=2)
+    load_replay_state(resumed, state, tmp_path / "ckpt")
     assert stored_ids(resumed) == [0, 1, 2, 3, 4]
     assert resumed.sample().batch_size == (2, T)
+
+
+def test_a_resume_samples_from_the_checkpoints_generator_though_a_newer_dump_is_on_disk(tmp_path):
+    """Killed after a later dump and before its checkpoint: the resume samples what the run did."""
+    ckpt = tmp_path / "ckpt"
+    buffer, state = _checkpointed(ckpt, seed=3)
+    expected = [buffer.sample()[keys.OBS][:, 0, 0].tolist() for _ in range(3)]
+    buffer.extend(trajectories(2, start=5))
+    buffer.storage.dumps(ckpt / "storage")  # the next checkpoint's dump, its checkpoint never written
+    resumed = make_trajectory_buffer(capacity=8, scratch_dir=ckpt / "storage", batch_size=2, seed=99)
+    load_replay_state(resumed, state, ckpt)
+    assert len(resumed) == 5 and stored_ids(resumed) == [0, 1, 2, 3, 4]
+    assert [resumed.sample()[keys.OBS][:, 0, 0].tolist() for _ in range(3)] == expected
+
+
+def test_a_replay_storage_holding_a_pickled_field_is_refused_unread(tmp_path):
+    """A crafted dump cannot run code on a resume: the storage is read as tensors only."""
+    ckpt = tmp_path / "ckpt"
+    _, state = _checkpointed(ckpt)
+    metadata = (ckpt / "storage" / "storage_metadata.json").read_text()
+    stored = TensorDict.load_memmap(ckpt / "storage").clone()
+    stored.set_non_tensor("evil", _RunsCode(tmp_path / "ran"))  # written as a pickle
+    shutil.rmtree(ckpt / "storage")
+    stored.memmap(ckpt / "storage")
+    (ckpt / "storage" / "storage_metadata.json").write_text(metadata)
+    resumed = make_trajectory_buffer(capacity=8, scratch_dir=ckpt / "storage", batch_size=2)
+    with pytest.raises(ConfigError, match="replay storage"):
+        load_replay_state(resumed, state, ckpt)
+    assert not (tmp_path / "ran").exists()
+
+
+class _RunsCode:
+    """Unpickled, it creates the file ``marker``: a stand-in for any code a pickle may run."""
+
+    def __init__(self, marker):
+        self.marker = marker
+
+    def __reduce__(self):
+        return Path.touch, (self.marker,)
 
 
 def test_a_scratch_dir_holding_a_storage_is_not_overwritten(tmp_path):

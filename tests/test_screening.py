@@ -135,11 +135,11 @@ def test_a_yaml_fleet_is_read_as_written_and_bad_entries_are_named(tmp_path):
     assert [d is None for d in fleet.systems] == [True, False, False]
     bad = tmp_path / "bad.yaml"
     bad.write_text("systems:\n  - {name: a, strength: 2}\n")
-    with pytest.raises(ValueError, match="systems entry 0 has unknown keys \\['strength'\\]"):
+    with pytest.raises(ValueError, match="systems\\[0\\].strength: unknown key"):
         load_fleet(bad, env)
-    bad.write_text("systems:\n  - {name: a, label: 1}\n  - {name: b}\n")
-    with pytest.raises(ValueError, match="label all or none"):
-        load_fleet(bad, env)
+    mixed = tmp_path / "mixed.yaml"  # labelled and unlabelled systems: the metrics read the labelled ones
+    mixed.write_text("systems:\n  - {name: a, label: 1}\n  - {name: b}\n")
+    assert load_fleet(mixed, env)[2] == [True, None]
 
 
 def test_tied_scores_share_a_rank():
@@ -147,7 +147,10 @@ def test_tied_scores_share_a_rank():
     np.testing.assert_array_equal(ranks(np.ones(3)), [1, 1, 1])
 
 
-def test_a_body_file_on_the_command_line_becomes_the_mjcf_preset(monkeypatch):
+def test_a_body_file_on_the_command_line_becomes_the_mjcf_preset(monkeypatch, tmp_path):
+    monkeypatch.chdir(tmp_path)
+    (tmp_path / "robots").mkdir()
+    write_arm(tmp_path / "robots" / "arm.xml")  # a file that is not there is refused, naming it
     seen = {}
     monkeypatch.setattr(sys, "argv", ["recipe", "body=robots/arm.xml", "preset=smoke"])
     body_files(lambda: seen.update(argv=list(sys.argv)))()

@@ -246,7 +246,7 @@ def test_the_schedule_defaults_are_the_papers_and_bad_values_are_refused():
     TrainSchedule(iterations=0, warmup=0, checkpoint_every=0, select_every=0, lr_model=1e-9)  # the extremes
     for bad in ({"iterations": -1}, {"warmup": 1.5}, {"log_every": "10"}, {"lr_model": 0}, {"lr_policy": -1e-3},
                 {"grad_clip": float("inf")}, {"lr_model": float("nan")}, {"lr_policy": "1e-3"}):
-        with pytest.raises(ValueError, match=f"TrainSchedule.{next(iter(bad))}"):
+        with pytest.raises(ValueError, match=f"train.{next(iter(bad))}="):
             TrainSchedule(**bad)
 
 

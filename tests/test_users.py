@@ -140,6 +140,19 @@ def test_synthetic_specs_determinism_and_regime():
     assert (late.max(1).values - late.min(1).values).float().mean() < 1
 
 
+@pytest.mark.parametrize("make", [lambda: SyntheticUsersEnv(50, user_seed=1, seed=2, num_probe=10),
+                                  lambda: VirtualTaobaoEnv(_vt_dir(), 50, seed=2, num_probe=10)],
+                         ids=["synthetic", "virtualtaobao"])
+def test_a_restored_random_state_replays_the_users_responses(make):
+    """``rng_state`` holds every stream the users draw from: a resumed run's users answer the same."""
+    env = make()
+    _random_rollout(env)
+    state = env.rng_state()
+    first = _random_rollout(env, seed=1)
+    env.set_rng_state(state)
+    assert torch.equal(_random_rollout(env, seed=1)[keys.OBS], first[keys.OBS])
+
+
 @pytest.mark.parametrize("ratio,k", [(0.005, 1), (0.01, 2), (0.015, 3)])
 def test_fake_clicks_change_exactly_k_steps(ratio, k):
     n, T = 40, 10

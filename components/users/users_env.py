@@ -70,3 +70,12 @@ class UsersEnv(SystemsEnv):
                          obs_noise=obs_noise, seed=seed, device=device, reward_anomaly=reward_anomaly)
         if seed is None:  # unseeded, the base's generator starts at 0: so do the responses
             self._seed_systems(0)
+
+    # The users' responses draw from a stream of their own (``_responses``, set by ``_seed_systems``):
+    # a checkpoint keeps it too, or a resumed run's users would answer differently.
+    def rng_state(self) -> dict:
+        return {**super().rng_state(), "responses": self._responses.get_state()}
+
+    def set_rng_state(self, state: dict) -> None:
+        super().set_rng_state(state)
+        self._responses.set_state(state["responses"])

@@ -49,7 +49,7 @@ sen:
 
 replay:
   capacity: 1000000
-  scratch_dir: null    # where the memmapped buffers live (null: <run_dir>/replay); checkpoints are zero-copy
+  scratch_dir: null    # where the memmapped buffers live (null: <run_dir>/replay); checkpoints read them in place, so a resume keeps it
 
 test:
   num_systems: 10000

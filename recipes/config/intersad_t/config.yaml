@@ -21,6 +21,7 @@ env:                   # the fleet (components.registry.make_fleet -> intersad.f
   horizon: 10          # T
   tolerance: 0.0       # manufacturing spread: every system's defect parameters x (1 + U(-tol, tol)), normal ones too
   backend: fast        # fast (mujoco.batch.Batch, threaded) | reference (DMControlWrapper in a SerialEnv)
+  nthread: null        # the fast backend's threads (null: every CPU this process may use); results do not depend on it
 
 train:
   seeds: 1            # training seeds: a count (seed, seed+1, ...) or a list; tables pool them
@@ -82,7 +83,7 @@ sen:
 
 replay:
   capacity: 1000000
-  scratch_dir: null    # where the memmapped buffers live (null: <run_dir>/replay); checkpoints are zero-copy
+  scratch_dir: null    # where the memmapped buffers live (null: <run_dir>/replay); checkpoints read them in place, so a resume keeps it
 
 test:
   num_systems: 1000
