@@ -2,6 +2,7 @@
 
     python benchmarks/calibrate_proxy.py --body cheetah                  # widths 0.5, 1, 2, 4 of today's ranges
     python benchmarks/calibrate_proxy.py --body ant --widths 1 2 --sequences 4
+    python benchmarks/calibrate_proxy.py --body walker --kinds gear damping --widths 4 8    # some kinds only
     python benchmarks/calibrate_proxy.py --body path/to/robot.xml --obs-noise 0.02 --control-timestep 0.02
 
 For each perturbation kind (radius, density, gear, damping) and width w: a proxy of that kind alone
@@ -13,7 +14,9 @@ proxy's iForest on the response). Prints one line per kind and width (median and
 per kind the width at which the median reaches ``--target`` (interpolated between the two widths that
 bracket it, on a log scale) and the range it gives, as ``proxy.<kind>=[low,high]`` overrides for
 ``recipes/intersad_t.py`` and as a ``proxy:`` block for a body preset (the shipped bodies' presets in
-``recipes/config/intersad_t/body/`` hold theirs). The last line is a JSON object with every score.
+``recipes/config/intersad_t/body/`` hold theirs). A kind that no width brackets is named with what each
+width gave, and the command line of the widths to try next (wider where every median fell short,
+narrower where every one passed). The last line is a JSON object with every score.
 
 A kind whose median sits near .5 adds noise to the proxy's mean, one near 1 adds nothing that tells
 probes apart: calibrated to a median of ~.7, as the unseen defects were (``calibrate_defects.py``),
@@ -25,6 +28,7 @@ from __future__ import annotations
 import argparse
 import json
 import math
+import shlex
 import sys
 import warnings
 from pathlib import Path
@@ -73,6 +77,32 @@ def width_at(target: float, med: dict[float, float]) -> float | None:
     return None
 
 
+def next_widths(target: float, med: dict[float, float]) -> tuple[str, list[float]]:
+    """The widths to try when none tried brackets ``target``: past the widest (every median below it:
+    ``("wider", [the widest, 2x, 4x])``) or short of the narrowest (every median above: ``("narrower",
+    [1/4, 1/2 of the narrowest, the narrowest])``), the edge kept so that the next run brackets it."""
+    ws = sorted(med)
+    if all(m < target for m in med.values()):
+        return "wider", [ws[-1], ws[-1] * 2, ws[-1] * 4]
+    if all(m > target for m in med.values()):
+        return "narrower", [ws[0] / 4, ws[0] / 2, ws[0]]
+    return "between", sorted({*ws, *(math.sqrt(a * b) for a, b in zip(ws, ws[1:]))})  # flat at the target
+
+
+def command(parser: argparse.ArgumentParser, args: argparse.Namespace, **changes) -> str:
+    """The command line of this script with ``args`` (the options left at their defaults left out) and ``changes``."""
+    words = ["python", "benchmarks/calibrate_proxy.py"]
+    for action in parser._actions:
+        if not action.option_strings or action.dest == "help":
+            continue
+        value = changes.get(action.dest, getattr(args, action.dest))
+        if action.dest != "body" and value == action.default:
+            continue
+        words += [action.option_strings[0], *(f"{v:g}" if isinstance(v, float) else str(v)
+                                              for v in (value if isinstance(value, list) else [value]))]
+    return shlex.join(words)
+
+
 def main(argv=None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--body", required=True,
@@ -82,6 +112,7 @@ def main(argv=None) -> dict:
     parser.add_argument("--control-timestep", type=float, default=None,
                         help="seconds per action (default: the body's own, as the recipe's env.control_timestep=null)")
     parser.add_argument("--widths", type=float, nargs="+", default=[0.5, 1, 2, 4])
+    parser.add_argument("--kinds", nargs="+", choices=KINDS, default=list(KINDS), help="the kinds to calibrate")
     parser.add_argument("--sequences", type=int, default=10)
     parser.add_argument("--target", type=float, default=0.7, help="the median ROC-AUC a calibrated kind reaches")
     parser.add_argument("--seed", type=int, default=4242, help="the proxy's seed (apart from every recipe's)")
@@ -100,7 +131,7 @@ def main(argv=None) -> dict:
     torch.set_num_threads(1)  # as the recipes
 
     results, overrides = {}, []
-    for kind in KINDS:
+    for kind in args.kinds:
         try:
             scores = medians(body, kind, args.widths, args.sequences, args.seed, **proxy_kwargs)
         except NoElement:
@@ -114,11 +145,27 @@ def main(argv=None) -> dict:
                          "range_at_target": None if w is None else list(widened(kind, w))}
         if w is not None:
             overrides.append(f"proxy.{kind}=[{','.join(map(str, widened(kind, w)))}]")
+        else:
+            direction, widths = next_widths(args.target, med)
+            results[kind]["medians"] = {str(k): round(m, 4) for k, m in med.items()}
+            results[kind]["next"] = {"direction": direction, "widths": widths,
+                                     "command": command(parser, args, kinds=[kind], widths=widths)}
+    retry = {}  # widths to try next -> the kinds that need them
     for kind, r in results.items():
-        found = "no width brackets it" if r["width_at_target"] is None else \
-            f"width {r['width_at_target']}: range {r['range_at_target']}"
-        print(f"{kind:8s} median {args.target} at {found}")
-    print("overrides:", " ".join(overrides))
+        if r["width_at_target"] is not None:
+            print(f"{kind:8s} median {args.target} at width {r['width_at_target']}: range {r['range_at_target']}")
+            continue
+        tried = ", ".join(f"{float(w):g} -> {m:.3f}" for w, m in r["medians"].items())
+        where = {"wider": f"every median is below {args.target}: try wider widths",
+                 "narrower": f"every median is above {args.target}: try narrower widths",
+                 "between": "the medians sit at it: try widths between"}[r["next"]["direction"]]
+        widths = r["next"]["widths"]
+        print(f"{kind:8s} median {args.target}: no width brackets it (width -> median: {tried}); {where} "
+              f"{' '.join(f'{w:g}' for w in widths)}")
+        retry.setdefault(tuple(widths), []).append(kind)
+    for widths, kinds in retry.items():
+        print(f"next, for {' and '.join(kinds)}: {command(parser, args, kinds=kinds, widths=list(widths))}")
+    print("overrides:", " ".join(overrides) if overrides else "(none: no kind's width brackets the target)")
     block = [f"  {kind}: {r['range_at_target']}\n" for kind, r in results.items() if r["range_at_target"] is not None]
     print("as a body preset's block:\nproxy:\n" + "".join(block), end="")
     out = {"body": args.body, "target": args.target, "sequences": args.sequences, "kinds": results}

@@ -3,8 +3,10 @@
     intersad screen CHECKPOINT FLEET [--out DIR] [--top 10] [--detector NAME] [--seed 0]
 
 Probes every system of FLEET once with the checkpoint's probe, scores them with its detector
-(fitted on FLEET), and writes ``DIR/scores.csv`` (system, score, rank, unstable[, label]) and
-``DIR/ranking.png``; prints the top ranks, and ROC-AUC / AP when FLEET has labels. FLEET is
+(fitted on FLEET), and writes ``DIR/scores.csv`` (system, score, rank, flagged, unstable[, label];
+flagged: 1 where the detector's own threshold, its contamination share, flags it) and
+``DIR/ranking.png`` (DIR: ``--out``, default ``screening/<FLEET's name>`` beside the checkpoint);
+prints the top ranks, how many were flagged, and ROC-AUC / AP when FLEET has labels. FLEET is
 
 - a directory of MJCF files, one system each (its file name is its name), and optionally a
   ``labels.csv`` (``system,label`` rows, label 1 = known anomalous); every file must compile to the
@@ -205,6 +207,14 @@ def detector_option(value: str | None, option: str = "--detector"):
     return detector
 
 
+def default_out(checkpoint, fleet) -> Path:
+    """``intersad screen``'s ``--out`` left out: ``screening/<the fleet's name>`` beside the checkpoint
+    (``<run>/checkpoints/<method>/seed<S>/screening/fleet`` for ``fleet.yaml`` or a directory ``fleet/``),
+    as ``recipes/score.py`` writes ``scores/`` beside it; one folder per fleet screened."""
+    fleet = Path(fleet).resolve()
+    return Path(checkpoint).parent / "screening" / (fleet.stem if fleet.is_file() else fleet.name or "fleet")
+
+
 def _screen(args) -> dict:
     state = load_checkpoint(args.checkpoint)
     env = state["config"]["env"]
@@ -216,11 +226,19 @@ def _screen(args) -> dict:
         method = checkpoint_method(state, args.detector)
     except (ValueError, KeyError, FileNotFoundError, ImportError) as e:  # DefectError included
         raise ConfigError(f"{args.fleet}: {e}") from e
-    found = screen(fleet, method, args.out, names=names, labels=labels, seed=args.seed, top_k=args.top)
+    out = default_out(args.checkpoint, args.fleet) if args.out is None else Path(args.out)
+    found = screen(fleet, method, out, names=names, labels=labels, seed=args.seed, top_k=args.top)
     print(f"{len(names)} systems screened with {args.checkpoint} (iteration {state['iteration']}); "
-          f"wrote {Path(args.out) / 'scores.csv'} and ranking.png")
+          f"wrote {out / 'scores.csv'} and {out / 'ranking.png'}")
+    flagged = dict(zip(found["systems"], found["flagged"]))
     for name, s, rank in found["top"]:
-        print(f"{rank:>5}  {name}  {s:.4g}")
+        print(f"{rank:>5}  {name}  {s:.4g}" + ("  flagged" if flagged[name] else ""))
+    rule = ""
+    if found["threshold"] is not None:  # the detector's own: the (1 - contamination) quantile of the scores
+        share = method.detector.get_params().get("contamination")
+        rule = f": score above the detector's threshold {found['threshold']:.4g}" + (
+            "" if share is None else f" (contamination={share})")
+    print(f"flagged: {int(found['flagged'].sum())} of {len(names)} systems{rule}")
     if found["unstable"].any():
         print(f"unstable while probed (ranked first): {int(found['unstable'].sum())} systems")
     if found["metrics"]:
@@ -228,24 +246,49 @@ def _screen(args) -> dict:
     return found
 
 
+def _compare(args) -> dict:
+    """``intersad compare RUN_DIR [RUN_DIR ...]``: the table (``intersad.compare``) printed, compare.png written."""
+    from intersad.compare import compare, plot
+
+    if args.out is not None and Path(args.out).exists() and not Path(args.out).is_dir():
+        raise ConfigError(f"--out={args.out}: a file, not a directory (compare.png goes in it)")
+    found = compare(args.runs)
+    print(found["table"])
+    out = Path(args.out) if args.out is not None else Path(found["runs"][0]).resolve().parent
+    print(f"\nwrote {plot(found, out / 'compare.png')}")
+    return found
+
+
 @one_line_errors
 def main(argv=None) -> None:
     parser = ArgumentParser(prog="intersad", description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    from intersad import __version__  # the installed distribution's (importlib.metadata)
+
+    parser.add_argument("--version", action="version", version=f"intersad {__version__}")
     commands = parser.add_subparsers(dest="command", required=True)
     s = commands.add_parser("screen", help="rank the systems of a fleet with a trained checkpoint")
     s.add_argument("checkpoint", help="a run's checkpoints/<method>/seed<S>/checkpoint.pt")
     s.add_argument("fleet", help="a directory of MJCF files or a YAML fleet")
-    s.add_argument("--out", default="screening", help="where scores.csv and ranking.png go (default: screening)")
+    s.add_argument("--out", default=None, help="where scores.csv and ranking.png go (default: screening/<FLEET's "
+                   "name> beside the checkpoint, e.g. checkpoints/intersad_t/seed0/screening/fleet)")
     s.add_argument("--top", type=int, default=10, help="how many top ranks to print")
     s.add_argument("--detector", default=None, help="a detector's short name or {name: iforest, n_estimators: 300} "
                    "or {_target_: ...} (default: the checkpoint's)")
     s.add_argument("--seed", type=int, default=0, help="seeds the initial states, noise and detector")
+    c = commands.add_parser("compare", help="runs' results side by side: a markdown table and compare.png")
+    c.add_argument("runs", nargs="+", metavar="RUN_DIR", help="run directories or their results.json, or a "
+                   "sweep's directory (-m: its jobs DIR/0, DIR/1 ...)")
+    c.add_argument("--out", default=None, help="where compare.png goes (default: the first run's parent, a "
+                   "sweep's directory)")
     args = parser.parse_args(argv)
+    if args.command == "compare":
+        _compare(args)
+        return
     if args.top < 1:
         raise ConfigError(f"--top={args.top}: must be an int >= 1")
     if args.seed < 0:
         raise ConfigError(f"--seed={args.seed}: must be an int >= 0")
-    if Path(args.out).exists() and not Path(args.out).is_dir():
+    if args.out is not None and Path(args.out).exists() and not Path(args.out).is_dir():
         raise ConfigError(f"--out={args.out}: a file, not a directory (scores.csv and ranking.png go in it)")
     args.detector = detector_option(args.detector)
     found = _screen(args)

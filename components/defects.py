@@ -42,7 +42,7 @@ THICK = (THICK_CHEETAH, THICK_WALKER, THICK_HOPPER, THICK_QUADRUPED, THICK_ANT) 
 # measuring generalisation only: the method is tuned on the thick defects above and on normal fleets,
 # then measured on these. Each is calibrated so that one shared uniform random sequence (RS-iForest
 # on the response s_1..s_T, 1000 systems, 10% defective, the body's preset noise) has a median ROC-AUC
-# of .6-.8 over 20 sequences: `python benchmarks/calibrate_defects.py` (README "Unseen-defect set").
+# of .6-.8 over 20 sequences: `python benchmarks/calibrate_defects.py` (docs/results.md, "Unseen-defect set").
 UNSEEN = [  # (body, defect)
     ("cheetah", Defect(actuator_gear(["bthigh", "bshin", "bfoot"], scale=0.87), name="weak_back_actuators_cheetah")),
     ("cheetah", Defect(joint_damping(["fthigh", "fshin", "ffoot"], scale=1.7), name="damped_front_joints_cheetah")),

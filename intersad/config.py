@@ -33,6 +33,15 @@ class ConfigError(ValueError):
     """A value the user gave (a config key, a file, a defect) that cannot work; the message names it."""
 
 
+def flatten(d: dict, prefix: str = ""):
+    """``(dotted key, value)`` of every leaf of a nested dict (an empty dict is a leaf)."""
+    for k, v in d.items():
+        if isinstance(v, dict) and v:
+            yield from flatten(v, f"{prefix}{k}.")
+        else:
+            yield f"{prefix}{k}", v
+
+
 def _is_int(v) -> bool:
     return isinstance(v, int) and not isinstance(v, bool)
 
@@ -131,6 +140,7 @@ def validate(cfg: DictConfig, rules: dict[str, Rule], checks: tuple[Callable[[Di
 
     Raises ``ConfigError("key=value: what is wrong")`` at the first bad value. A key missing from
     ``cfg``, or left at ``???``, is an error too: a rule exists because the recipe reads the key.
+    Rules and checks that are ``deferred`` (they import torch) come after every other.
     """
     try:
         missing = sorted(OmegaConf.missing_keys(cfg))  # reads every value, resolving each ${...}
@@ -138,22 +148,57 @@ def validate(cfg: DictConfig, rules: dict[str, Rule], checks: tuple[Callable[[Di
         raise ConfigError(f"{e.full_key}: {str(e).splitlines()[0]}: set it in the config or on the command") from e
     for key in missing:
         raise ConfigError(f"{key}: must be given (it has no default): add {key}=... to the command")
-    for key, rule in rules.items():
-        value = OmegaConf.select(cfg, key, default=_MISSING)
-        if value is _MISSING:
-            raise ConfigError(f"{key}: missing from the config")
-        if isinstance(value, (DictConfig, ListConfig)):
-            value = OmegaConf.to_container(value, resolve=True)
-        problem = rule(value)
-        if problem:
-            raise ConfigError(f"{key}={shown(value)}: {problem}")
-    for check in checks:
-        problem = check(cfg)
-        if problem:
-            raise ConfigError(problem)
+    # the plain rules and checks first, then the deferred ones (which import torch: seconds), so that a
+    # mistyped plain value is refused before anything heavy is imported
+    for late in (False, True):
+        for key, rule in rules.items():
+            if is_deferred(rule) != late:
+                continue
+            value = OmegaConf.select(cfg, key, default=_MISSING)
+            if value is _MISSING:
+                raise ConfigError(f"{key}: missing from the config")
+            if isinstance(value, (DictConfig, ListConfig)):
+                value = OmegaConf.to_container(value, resolve=True)
+            problem = rule(value)
+            if problem:
+                raise ConfigError(f"{key}={shown(value)}: {problem}")
+        for check in checks:
+            problem = check(cfg) if is_deferred(check) == late else None
+            if problem:
+                raise ConfigError(problem)
 
 
 _MISSING = object()
+
+
+class _Deferred:
+    """A rule or check that ``make()`` builds where it is first used (``deferred``)."""
+
+    def __init__(self, make: Callable[[], Callable]):
+        self.make, self.built = make, None
+
+    def __call__(self, value):
+        if self.built is None:
+            self.built = self.make()
+        return self.built(value)
+
+
+def deferred(make: Callable[[], Callable]) -> Callable:
+    """The rule (or check) ``make()`` returns, built where first used: for one that needs a module
+    importing torch (a registry's part names, a constant of the fleet's). ``validate`` checks it after
+    every plain rule and check, so a mistyped plain value is refused in a second, before the import.
+
+    >>> sen_form = deferred(lambda: choice("norm", "variance"))  # e.g. choice(*intersad.losses.SEN_FORMS)
+    >>> sen_form("l1"), is_deferred(sen_form)
+    ("must be one of ['norm', 'variance']", True)
+    """
+    return _Deferred(make)
+
+
+def is_deferred(rule: Callable) -> bool:
+    """Whether ``validate`` checks ``rule`` last: ``deferred``, or marked ``rule.deferred = True`` (a check
+    that imports torch itself)."""
+    return isinstance(rule, _Deferred) or getattr(rule, "deferred", False) is True
 
 
 def shown(value) -> str:
@@ -198,9 +243,13 @@ def text(v):
 
 def recipe_rules(*, features) -> dict[str, Rule]:
     """The rules of the plain keys both recipes share (run, train, model sizes, replay, test, logger);
-    ``features`` are the names the recipe accepts. The parts (policy, encoder, detector...) are
-    checked by their registry's rules."""
-    from intersad.tracking import BACKENDS, WANDB_MODES
+    ``features`` are the names the recipe accepts (or their rule, a ``deferred`` one). The parts (policy,
+    encoder, detector...) are checked by their registry's rules."""
+
+    def tracking():  # its constants' module imports torchrl (seconds)
+        from intersad import tracking
+
+        return tracking
 
     return {
         "seed": integer(min=0), "run_dir": text, "progress": boolean, "torch_threads": integer(min=1),
@@ -212,8 +261,9 @@ def recipe_rules(*, features) -> dict[str, Rule]:
         "replay.capacity": integer(min=1), "replay.scratch_dir": optional(text),
         "test.num_systems": integer(min=2), "test.anomaly_ratio": number(min=0, max=1, open_min=True, open_max=True),
         "test.repeats": integer(min=1), "test.seed": integer(min=0),
-        "test.feature": choice(*features),
-        "logger.backend": choice(*BACKENDS), "logger.mode": choice(*WANDB_MODES), "logger.project": text,
+        "test.feature": features if callable(features) else choice(*features),
+        "logger.backend": deferred(lambda: choice(*tracking().BACKENDS)),
+        "logger.mode": deferred(lambda: choice(*tracking().WANDB_MODES)), "logger.project": text,
     }
 
 
@@ -236,6 +286,9 @@ def search_schedule(cfg: DictConfig) -> str | None:
     return _schedule_problem(SearchSchedule, "search", OmegaConf.to_container(cfg.search, resolve=True))
 
 
+search_schedule.deferred = True  # imports torch: checked after the plain rules
+
+
 def train_schedule(cfg: DictConfig) -> str | None:
     """``train.*``'s schedule keys, checked by ``TrainSchedule`` itself, built as the run builds it."""
     from intersad.training import TrainSchedule
@@ -246,6 +299,10 @@ def train_schedule(cfg: DictConfig) -> str | None:
     if missing:
         return f"train.{missing[0]}: missing from the config"
     return _schedule_problem(TrainSchedule, "train", values)
+
+
+train_schedule.deferred = True  # imports torch: checked after the plain rules
+
 
 MIN_TEST_ANOMALIES = 5
 
@@ -286,6 +343,22 @@ def body_files(main: Callable) -> Callable:
         return main(*args, **kwargs)
 
     return one_line_errors(wrapped)
+
+
+def sweep_job(cfg: DictConfig) -> None:
+    """Under ``-m`` (a Hydra sweep), each job's ``run_dir`` is a directory of its own: the job's output
+    directory, ``hydra.sweep.dir/hydra.sweep.subdir`` (the recipes' configs: ``<run_dir>/<job number>``),
+    so that no job resumes another's checkpoints and ``intersad compare`` reads them side by side; a
+    ``replay.scratch_dir`` given, the job's buffers go in ``<scratch_dir>/<job number>``. A single run
+    keeps its ``run_dir``."""
+    from hydra.core.hydra_config import HydraConfig
+    from hydra.types import RunMode
+
+    if HydraConfig.initialized() and HydraConfig.get().mode == RunMode.MULTIRUN:
+        hydra = HydraConfig.get()
+        cfg.run_dir = hydra.runtime.output_dir
+        if OmegaConf.select(cfg, "replay.scratch_dir"):
+            cfg.replay.scratch_dir = os.path.join(cfg.replay.scratch_dir, str(hydra.sweep.subdir))
 
 
 def physical_memory() -> int:

@@ -77,7 +77,7 @@ class SENLoss(LossModule):
       steps nobody responds to (0 / eps = 0); ``relative_floor=eps`` scores such a step 1, as
       much as a response whose spread equals its mean. (On the synthetic users the floor kept
       the first pages from going to 0 clicks; VirtualTaobao and the robots keep 0, the form their
-      README figures were measured with.)
+      figures of docs/figures.md were measured with.)
 
     Output: ``keys.LOSS_SEN`` (differentiable scalar) and ``"embedding_spread"`` =
     ``mean_i ||u_i - u_c||_2^2`` (detached, the same quantity whatever the form, for logging).

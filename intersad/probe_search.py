@@ -2,7 +2,7 @@
 
 The paper's loop moves a policy by System Embedding Neutralization (SEN) alone: it makes normal
 systems respond alike, and a probe that makes *every* system respond alike, defective or not, is
-one of its minima; which probe training ends on depends on the seed (see the README's results).
+one of its minima; which probe training ends on depends on the seed (see docs/results.md).
 This module searches the probe for the quantity detection needs, the label-free
 ``intersad.sensitivity.SensitivityProxy``: how well a detector separates randomly perturbed bodies
 from nominal ones under the probe. That score rewards neutralisation (a small normal spread) and

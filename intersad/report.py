@@ -69,20 +69,111 @@ def _wrapped(title: str, width: int = 58) -> str:
     return "\n".join(textwrap.fill(part, width) for part in title.split("\n"))
 
 
+LINE_STYLES = ("-", "--", ":", "-.")
+MARKERS = (None, "o", "s", "^", "v", "D", "P", "X")
+MAIN_METHODS = ("InterSAD-T", "InterSAD-R")  # drawn first and thickest where present
+
+
+def method_styles(names) -> dict[str, dict]:
+    """A line style per method, ``{name: matplotlib keyword arguments}``, in drawing order: the main
+    method (``MAIN_METHODS``, else the first name) first, thickest and on top, in blue and solid.
+
+    Method ``i`` takes tab10 colour ``i % 10`` and dash ``(i + i // 20) % 4`` of ``LINE_STYLES``:
+    neighbours differ in both, and no two of the first 40 share colour and dash; past 40 a marker
+    (``MARKERS``) tells each group of 40 apart. So any number of methods reads apart in a legend."""
+    names = list(dict.fromkeys(names))
+    main = next((n for n in names if n in MAIN_METHODS), names[0] if names else None)
+    order = ([main] if main is not None else []) + [n for n in names if n != main]
+    colours = plt.get_cmap("tab10").colors
+    styles = {}
+    for i, name in enumerate(order):
+        style = dict(color=colours[i % 10], linestyle=LINE_STYLES[(i + i // 20) % 4],
+                     linewidth=2.8 if i == 0 else 1.5, zorder=3 if i == 0 else 2)
+        marker = MARKERS[(i // 40) % len(MARKERS)]
+        if marker is not None:
+            style.update(marker=marker, markevery=0.1, markersize=4)
+        styles[name] = style
+    return styles
+
+
+def _legend_outside(ax, title: str | None = None) -> None:
+    ax.legend(loc="upper left", bbox_to_anchor=(1.02, 1.0), borderaxespad=0.0, fontsize=8, handlelength=3.4,
+              title=title, title_fontsize=8, frameon=False)
+
+
 def plot_roc(results: dict, path: str | Path, title: str = "") -> None:
-    """ROC curves of every method on the first test repeat (the legend gives that repeat's ROC-AUC)."""
-    fig, ax = plt.subplots(figsize=(5.5, 5))
-    for name, r in results.items():
+    """ROC curves of every method on the first test repeat (the legend, right of the axes, gives that
+    repeat's ROC-AUC); each method a colour and dash of its own (``method_styles``)."""
+    styles = method_styles(results)
+    fig, ax = plt.subplots(figsize=(5.5, 5.0))  # the legend widens the saved image (bbox_inches="tight")
+    for name, style in styles.items():
+        r = results[name]
         fpr, tpr, _ = roc_curve(r["labels"], r["scores"])
-        ax.plot(fpr, tpr, label=f"{name} ({r['repeats'][0]['roc_auc']:.3f})")
-    ax.plot([0, 1], [0, 1], color="grey", linestyle=":", linewidth=1)
+        ax.plot(fpr, tpr, label=f"{name} ({r['repeats'][0]['roc_auc']:.3f})", **style)
+    ax.plot([0, 1], [0, 1], color="grey", linestyle=":", linewidth=1, zorder=1)
     heading = f"{title}\nROC curves of the first test fleet" if title else "ROC curves of the first test fleet"
-    ax.set(xlabel="false positive rate", ylabel="true positive rate")
+    ax.set(xlabel="false positive rate", ylabel="true positive rate", xlim=(-0.01, 1.01), ylim=(-0.01, 1.01))
+    ax.set_aspect("equal")
+    ax.grid(alpha=0.25)
     ax.set_title(_wrapped(heading), fontsize=9)
-    ax.legend(fontsize=7, loc="lower right")
-    fig.tight_layout()
-    fig.savefig(path, dpi=120)
+    _legend_outside(ax, "method (ROC-AUC)")
+    fig.savefig(path, dpi=120, bbox_inches="tight")
     plt.close(fig)
+
+
+def _tag_text(value) -> str:
+    """A section's tag value as a label: a defect by its name (an edit list: ``edits``)."""
+    if isinstance(value, dict) and isinstance(value.get("name"), str):
+        return value["name"]
+    if isinstance(value, (dict, list, tuple)):
+        return "edits"
+    return str(value)
+
+
+def section_labels(tags: list[dict]) -> tuple[list[str], str]:
+    """An x tick label per section's tags, and the axis' name: the tag's name where the sections
+    differ in one tag only (``fake_click_ratio``), else each label ``key=value, ...``."""
+    keys = list(dict.fromkeys(k for t in tags for k in t))
+    if len(keys) == 1:
+        return [_tag_text(t.get(keys[0], "-")) for t in tags], keys[0]
+    return [", ".join(f"{k}={_tag_text(v)}" for k, v in t.items()) or "-" for t in tags], "setting"
+
+
+def plot_summary(sections: list[tuple[dict, dict]], path: str | Path, title: str = "") -> None:
+    """One figure of every setting (``Run.report``'s sections, e.g. one per fake-click ratio): ROC-AUC
+    and, beside it, AP of each method, mean +- std over the test fleets, a line per method in its
+    ``plot_roc`` style."""
+    names = list(dict.fromkeys(n for _, results in sections for n in results))
+    styles = method_styles(names)
+    ticks, axis = section_labels([t for t, _ in sections])
+    x = np.arange(len(sections), dtype=float)
+    width = 0.3 / max(len(styles), 1)  # the methods' points side by side at each setting, their bars apart
+    fig, axes = plt.subplots(1, 2, figsize=(11.5, 4.6), sharex=True)
+    for ax, metric, label in zip(axes, ("roc_auc", "ap"), ("ROC-AUC", "AP")):
+        for k, (name, style) in enumerate(styles.items()):
+            mean = np.array([r[name]["summary"][f"{metric}_mean"] if name in r else np.nan for _, r in sections])
+            std = np.array([r[name]["summary"][f"{metric}_std"] if name in r else np.nan for _, r in sections])
+            ax.errorbar(x + (k - (len(styles) - 1) / 2) * width, mean, yerr=std, capsize=2, elinewidth=0.8,
+                        label=name, **{"marker": "o", "markersize": 4, **style})
+        long = max(map(len, ticks)) > 12
+        ax.set_xticks(x, ticks, rotation=20 if long else 0, ha="right" if long else "center", fontsize=8)
+        ax.set(xlabel=axis, ylabel=f"{label} (mean ± std)", ylim=(-0.02, 1.02))
+        ax.grid(alpha=0.25)
+        ax.set_title(label, fontsize=9)
+    fig.suptitle(_wrapped(title or "every setting", 110), fontsize=9)
+    _legend_outside(axes[-1], "method")
+    fig.savefig(path, dpi=120, bbox_inches="tight")
+    plt.close(fig)
+
+
+def results_table(sections: list[tuple[dict, dict]]) -> tuple[list[str], list[list]]:
+    """The printed tables as one: ``(columns, rows)``, a row per setting and method (its tags, the
+    method, every summary value), for ``wandb.Table``."""
+    keys = list(dict.fromkeys(k for t, _ in sections for k in t))
+    metrics = list(dict.fromkeys(m for _, results in sections for r in results.values() for m in r["summary"]))
+    rows = [[_tag_text(t.get(k, "")) for k in keys] + [name] + [float(r["summary"].get(m, np.nan)) for m in metrics]
+            for t, results in sections for name, r in results.items()]
+    return keys + ["method"] + metrics, rows
 
 
 def points_with_counts(xy: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

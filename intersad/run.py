@@ -12,7 +12,6 @@ import hashlib
 import json
 import logging
 import os
-import re
 from concurrent.futures import ThreadPoolExecutor
 from dataclasses import dataclass
 from pathlib import Path
@@ -23,9 +22,18 @@ from omegaconf import DictConfig, OmegaConf
 
 from intersad import config, report
 from intersad.checkpoint import Checkpointer
-from intersad.config import ConfigError
+from intersad.config import ConfigError, flatten
 from intersad.probe_search import SearchResult, SearchSchedule, search_probe
-from intersad.tracking import ThreadSafeLogger, make_logger, metric_path, rewind
+from intersad.tracking import (
+    ThreadSafeLogger,
+    hydra_log_file,
+    log_media,
+    make_logger,
+    metric_path,
+    rewind,
+    slug,
+    tee_stdout,
+)
 from intersad.training import Member, TrainSchedule, train_population
 
 
@@ -52,10 +60,6 @@ def variants(method: str, ablations=("sen", "erm"), full_name: str | None = None
     ]
 
 
-def slug(name: str) -> str:
-    return re.sub(r"[^a-z0-9]+", "_", name.lower()).strip("_")
-
-
 # Config keys that cannot change what a method trains, so a resume may change them: where the run
 # lives and what it prints, which methods run, and the test protocol. (`seed` and `train.seeds`
 # pick training seeds, and each seed's checkpoints live apart; `train.population` only changes float
@@ -73,6 +77,19 @@ RESUME_FREE = ("seed", "train.seeds", "train.population", "run_dir", "progress",
                "search.finalists", "proxy.validation",
                "workers", "ray",  # where the search's candidates are scored, not what they score
                "env.nthread")  # the fast backend's threads: the same trajectories on any number
+# (`env.defect` too, where no training fleet carries it: `training_view`.)
+
+
+def training_view(config: dict) -> dict:
+    """``config`` as training reads it: ``env.defect`` reaches a training fleet only through its anomalies
+    (``train.anomaly_ratio`` > 0) or its manufacturing spread (``env.tolerance`` > 0), and never the
+    search's proxy; otherwise it is the test fleets' alone, which a resume may change as it may
+    ``test.defects``, and it reads as null here (so a run's signature is as with the default defect)."""
+    env, train = config.get("env"), config.get("train")
+    if (isinstance(env, dict) and env.get("defect") is not None and isinstance(train, dict)
+            and train.get("anomaly_ratio") == 0 and not env.get("tolerance")):
+        return {**config, "env": {**env, "defect": None}}
+    return config
 
 
 def _member_part(seed: int | None, candidate: int = 0) -> str:
@@ -80,26 +97,19 @@ def _member_part(seed: int | None, candidate: int = 0) -> str:
     return "_".join(([] if seed is None else [f"seed{seed}"]) + ([f"candidate{candidate}"] if candidate else []))
 
 
-def _flatten(d: dict, prefix: str = ""):
-    for k, v in d.items():
-        if isinstance(v, dict) and v:
-            yield from _flatten(v, f"{prefix}{k}.")
-        else:
-            yield f"{prefix}{k}", v
-
-
 def config_changes(old: dict, new: dict, free=RESUME_FREE) -> list[str]:
     """``"key: old -> new"`` for every dotted key whose value differs, except keys under ``free``."""
-    a, b = dict(_flatten(old)), dict(_flatten(new))
+    a, b = dict(flatten(old)), dict(flatten(new))
     unset = "<unset>"
     return [f"{k}: {a.get(k, unset)} -> {b.get(k, unset)}" for k in sorted(set(a) | set(b))
             if a.get(k, unset) != b.get(k, unset) and not any(k == f or k.startswith(f + ".") for f in free)]
 
 
 def run_signature(config: dict, free=RESUME_FREE) -> str:
-    """A hash of the settings a resume may not change (all but ``free``): stored in every checkpoint
-    file of a run, so that a file copied in from another run is refused."""
-    kept = {k: v for k, v in _flatten(config) if not any(k == f or k.startswith(f + ".") for f in free)}
+    """A hash of the settings a resume may not change (all but ``free``, read as ``training_view``, as
+    ``Run._check_resume`` reads them): stored in every checkpoint file of a run, so that a file copied in
+    from another run is refused."""
+    kept = {k: v for k, v in flatten(training_view(config)) if not any(k == f or k.startswith(f + ".") for f in free)}
     return hashlib.sha1(json.dumps(kept, sort_keys=True, default=str).encode()).hexdigest()[:16]
 
 
@@ -177,15 +187,19 @@ class Run:
             cfg.logger.backend, self.dir, exp_name, project=cfg.logger.project, mode=cfg.logger.mode,
             config=self.config,
         )
+        # what the run prints (its tables and lines, a recipe's own too) also goes to Hydra's run log,
+        # <hydra.run.dir = run_dir>/<recipe>.log; the console's output is unchanged
+        self.log_file = tee_stdout(hydra_log_file())
         self.progress = bool(cfg.progress)
         # train.seeds: a recipe seeds torch with each where it builds that seed's models, so they are
         # what a run of that seed alone builds
         self.seeds = training_seeds(cfg.train.seeds, base=cfg.seed)
 
     def _check_resume(self) -> None:
-        """Refuse to resume methods trained under other settings (``RESUME_FREE`` aside), listing each."""
+        """Refuse to resume methods trained under other settings (``RESUME_FREE`` and, where no training
+        fleet reads it, ``env.defect`` aside: ``training_view``), listing each."""
         for path in sorted((self.dir / "checkpoints").glob("**/config.json")):
-            changes = config_changes(json.loads(path.read_text()), self.config)
+            changes = config_changes(training_view(json.loads(path.read_text())), training_view(self.config))
             if changes:
                 method = path.parent.relative_to(self.dir / "checkpoints")
                 raise ConfigError(f"run_dir={self.dir}: {method} was trained with other settings ("
@@ -302,7 +316,9 @@ class Run:
             self.logger = logger
 
     def report(self, sections: list[tuple[dict, dict]], payload: dict, title: str, embed: tuple = ()) -> dict:
-        """Write ``results.json``, print the tables, plot ROC curves and the first section's embedding.
+        """Write ``results.json``, print the tables, plot ROC curves and the first section's embedding,
+        and with several sections ``summary.png`` (``report.plot_summary``); a wandb logger gets the
+        figures as ``wandb.Image`` and the tables as one ``wandb.Table``.
 
         Args:
             sections: ``(tags, results)`` pairs: ``tags`` labels a setting (``{}`` for InterSAD-T,
@@ -312,6 +328,7 @@ class Run:
         """
         payload = {**payload, "config": self.config}
         report.write_json(self.dir / "results.json", payload)
+        figures = {}
         # file names from each defect's name, never its repr (a "/" or braces in it would break the path)
         for (tags, results), suffix in zip(sections, report.file_suffixes([t for t, _ in sections])):
             heading = title + "".join(f", {k}={v}" for k, v in tags.items())
@@ -323,15 +340,20 @@ class Run:
                           f"{len(r['unstable'])} test fleets (ranked most anomalous); in the first fleet: "
                           f"{r['unstable'][0][:20]}")
             report.plot_roc(results, self.dir / f"roc{suffix}.png", heading)
+            figures[f"roc{suffix}"] = self.dir / f"roc{suffix}.png"
             for name in embed:
                 r = results[name]
                 report.plot_embedding(r["features"], r["labels"], self.dir / f"pca_{slug(name)}{suffix}.png",
                                       f"{name}: features of the first test fleet{heading[len(title):]}")
             if self.logger is not None:
-                rewind(self.logger, f"eval{suffix}", -1)  # a rerun of a finished run logs its table once, not again
+                rewind(self.logger, metric_path(f"eval{suffix}"), -1)  # a rerun of a finished run logs its table once
                 for name, s in summaries.items():
                     for key, value in s.items():
                         self.logger.log_scalar(metric_path(f"eval{suffix}", name, key), value, step=0)
+        if len(sections) > 1:  # several settings (anomaly strengths, defects, noise levels): one figure of all
+            report.plot_summary(sections, self.dir / "summary.png", title)
+            figures["summary"] = self.dir / "summary.png"
+        log_media(self.logger, figures, {"results": report.results_table(sections)})  # wandb only
         print(f"\nresults: {self.dir / 'results.json'}")
         return payload
 

@@ -2,9 +2,12 @@
 
 The product's last step, with no labels needed: ``screen`` probes the fleet, scores each system
 with the method's detector (fitted on this fleet, as the test protocol does), and writes
-``scores.csv`` (system, score, rank, unstable) and ``ranking.png`` into a directory. Tied scores
-share a rank (competition ranking: 1, 2, 2, 4), and a system that went unstable under the probe
-ranks above every stable one. Given labels, it also reports ROC-AUC and average precision.
+``scores.csv`` (system, score, rank, flagged, unstable) and ``ranking.png`` into a directory. Tied
+scores share a rank (competition ranking: 1, 2, 2, 4), and a system that went unstable under the
+probe ranks above every stable one. ``flagged`` answers "is it anomalous" as the detector itself
+does, from the same fit: PyOD's ``labels_``, 1 above its ``threshold_`` (the ``1 - contamination``
+quantile of the fleet's scores: ``contamination=0.1`` flags the top 10%); a system that went unstable
+is flagged too. Given labels, it also reports ROC-AUC and average precision.
 """
 
 from __future__ import annotations
@@ -16,8 +19,12 @@ from typing import Sequence
 import numpy as np
 
 from intersad import keys
-from intersad.evaluation import Method, probe, score, unstable_systems
+from intersad.detectors import seeded
+from intersad.evaluation import Method, probe, unstable_first, unstable_systems
+from intersad.features import features
 from intersad.metrics import detection_metrics
+
+TOP_NAMED = 10  # systems named on ranking.png
 
 
 def ranks(scores: np.ndarray) -> np.ndarray:
@@ -34,14 +41,49 @@ def csv_cell(value):
     return value
 
 
+def fit_and_flag(td, method: Method, seed: int) -> tuple[np.ndarray, np.ndarray, float | None]:
+    """``evaluation.score``'s scores of the probed ``td`` (per probing slot; unstable systems lifted
+    above all), and from the same fitted detector which systems it flags and its threshold.
+
+    A flag is the detector's own: PyOD's ``labels_`` if it sets them, else its scores above its
+    ``threshold_``, else its ``predict`` of the fitted rows, else (no threshold of its own) the
+    contamination rule PyOD's detectors follow, its raw scores above their ``1 - contamination``
+    quantile; a detector with none of these flags nothing. Unstable systems are flagged. The
+    threshold (None where the detector has none) is on the raw scores, which stable systems keep.
+    """
+    detector = seeded(method.detector, seed)
+    x = features(td, kind=method.feature, encoder=method.encoder)
+    raw = np.asarray(detector.fit(x).decision_scores_, dtype=np.float64)
+    unstable = unstable_systems(td)
+    threshold = getattr(detector, "threshold_", None)
+    threshold = None if threshold is None else float(threshold)
+    contamination = getattr(detector, "contamination", None)
+    if getattr(detector, "labels_", None) is not None:
+        flagged = np.asarray(detector.labels_).astype(bool)
+    elif threshold is not None:
+        flagged = raw > threshold
+    elif hasattr(detector, "predict"):
+        flagged = np.asarray(detector.predict(x)).astype(bool)
+    elif isinstance(contamination, float) and 0 < contamination < 1:
+        threshold = float(np.percentile(raw, 100 * (1 - contamination)))
+        flagged = raw > threshold
+    else:
+        flagged = np.zeros(len(raw), dtype=bool)
+    return unstable_first(raw, unstable), flagged | unstable, threshold
+
+
 def screen(fleet, method: Method, out_dir: str | Path, *, names: Sequence[str] | None = None,
            labels: Sequence[bool | None] | None = None, seed: int = 0, top_k: int = 10) -> dict:
     """Probe and rank every system of ``fleet`` (all of them in one probing batch) with ``method``.
 
-    Writes ``out_dir/scores.csv`` (sorted by rank, with a ``label`` column if ``labels`` are given,
-    empty for a system labelled None) and ``out_dir/ranking.png``. Returns ``{"systems", "scores",
-    "ranks", "unstable", "top", "metrics", "labelled"}``; ``metrics`` (ROC-AUC, AP, precision@n) are
-    over the ``labelled`` systems (those with a label), None without labels or with one class only.
+    Writes ``out_dir/scores.csv`` (system, score, rank, flagged, unstable, sorted by rank, with a
+    ``label`` column if ``labels`` are given, empty for a system labelled None) and
+    ``out_dir/ranking.png`` (the top ``TOP_NAMED`` named, flagged ones marked, the threshold drawn).
+    Returns ``{"systems", "scores", "ranks", "flagged", "threshold", "unstable", "top", "metrics",
+    "labelled"}``; ``flagged`` is the detector's own verdict (``fit_and_flag``), ``threshold`` its
+    threshold on the scores (None if it has none), ``top`` ``(name, score, rank)`` rows;
+    ``metrics`` (ROC-AUC, AP, precision@n) are over the ``labelled`` systems (those with a label),
+    None without labels or with one class only.
     """
     n = fleet.num_systems
     if n < 2:
@@ -53,10 +95,12 @@ def screen(fleet, method: Method, out_dir: str | Path, *, names: Sequence[str] |
         raise ValueError(f"{len(names)} names and {None if labels is None else len(labels)} labels for {n} systems")
     fleet.set_seed(seed)
     td = probe(fleet, method.policy(0))
-    _, scores = score(td, method, seed)
+    scores, flags, threshold = fit_and_flag(td, method, seed)
     order = td[keys.SYSTEM_INDEX][:, 0].numpy()  # probing slot -> system
     scores_by_system = np.empty(n)
     scores_by_system[order] = scores
+    flagged = np.zeros(n, dtype=bool)
+    flagged[order] = flags
     unstable = np.zeros(n, dtype=bool)
     unstable[order] = unstable_systems(td)
     rank = ranks(scores_by_system)
@@ -71,43 +115,83 @@ def screen(fleet, method: Method, out_dir: str | Path, *, names: Sequence[str] |
     by_rank = np.argsort(rank, kind="stable")
     with open(out / "scores.csv", "w", newline="") as f:
         w = csv.writer(f)
-        w.writerow(["system", "score", "rank", "unstable"] + (["label"] if labels is not None else []))
+        w.writerow(["system", "score", "rank", "flagged", "unstable"] + (["label"] if labels is not None else []))
         for i in by_rank:
-            w.writerow([csv_cell(names[i]), f"{scores_by_system[i]:.6g}", int(rank[i]), int(unstable[i])]
-                       + ([int(labels[i]) if known[i] else ""] if labels is not None else []))
-    _plot_ranking(out / "ranking.png", scores_by_system[by_rank], unstable[by_rank],
-                  None if labels is None else labels[by_rank], metrics, known[by_rank])
+            w.writerow([csv_cell(names[i]), f"{scores_by_system[i]:.6g}", int(rank[i]), int(flagged[i]),
+                        int(unstable[i])] + ([int(labels[i]) if known[i] else ""] if labels is not None else []))
+    _plot_ranking(out / "ranking.png", [names[i] for i in by_rank], scores_by_system[by_rank], rank[by_rank],
+                  flagged[by_rank], threshold, unstable[by_rank], None if labels is None else labels[by_rank],
+                  metrics, known[by_rank])
     top = [(names[i], float(scores_by_system[i]), int(rank[i])) for i in by_rank[:top_k]]
-    return {"systems": names, "scores": scores_by_system, "ranks": rank, "unstable": unstable, "top": top,
-            "metrics": metrics, "labelled": int(known.sum())}
+    return {"systems": names, "scores": scores_by_system, "ranks": rank, "flagged": flagged, "threshold": threshold,
+            "unstable": unstable, "top": top, "metrics": metrics, "labelled": int(known.sum())}
 
 
-def _plot_ranking(path: Path, scores: np.ndarray, unstable: np.ndarray, labels, metrics, known) -> None:
+def _shorten(name: str, width: int = 28) -> str:
+    return name if len(name) <= width else name[: width - 1] + "\u2026"
+
+
+def label_heights(scores: np.ndarray, k: int, column: int, low: float, high: float,
+                  room: float = 0.5) -> tuple[np.ndarray, float]:
+    """Where the names of the top ``k`` of ``scores`` (sorted, descending) go on ranking.png: ``k``
+    heights, evenly spaced in a column above every point right of rank ``column``, and the y-axis top
+    that leaves that column at least ``room`` of the axis height (raised above ``high`` if need be)."""
+    span = max(high - low, 1e-12)
+    floor = scores[column] + 0.1 * span if column < len(scores) else low  # clear of the points under the column
+    top = max(high + 0.04 * span, (floor - room * low) / (1 - room))  # (top - floor) >= room * (top - low)
+    return np.linspace(top - 0.03 * (top - low), floor, k) if k > 1 else np.array([top - 0.03 * (top - low)]), top
+
+
+def _plot_ranking(path: Path, names: list[str], scores: np.ndarray, rank: np.ndarray, flagged: np.ndarray,
+                  threshold: float | None, unstable: np.ndarray, labels, metrics, known) -> None:
+    """The fleet by rank: every system's score, the flagged ones ringed, the detector's threshold as a
+    dashed line, and the top ``TOP_NAMED`` named in a column beside them (flagged names in bold)."""
     import matplotlib
 
     matplotlib.use("Agg")
     import matplotlib.pyplot as plt
 
-    fig, ax = plt.subplots(figsize=(7, 3.5))
-    x = np.arange(1, len(scores) + 1)
+    n = len(scores)
+    fig, ax = plt.subplots(figsize=(9, 4.8))
+    x = np.arange(1, n + 1)
     if labels is None:
-        ax.scatter(x, scores, s=8, c="tab:blue", label="system")
+        ax.scatter(x, scores, s=10, c="tab:blue", label="system", zorder=2)
     else:
         if not known.all():
-            ax.scatter(x[~known], scores[~known], s=8, c="tab:gray", label="unlabelled")
+            ax.scatter(x[~known], scores[~known], s=10, c="tab:gray", label="unlabelled", zorder=2)
         normal, anomalous = known & ~labels, known & labels
-        ax.scatter(x[normal], scores[normal], s=8, c="tab:blue", label="labelled normal")
-        ax.scatter(x[anomalous], scores[anomalous], s=24, marker="x", c="tab:red", label="labelled anomalous")
+        ax.scatter(x[normal], scores[normal], s=10, c="tab:blue", label="labelled normal", zorder=2)
+        ax.scatter(x[anomalous], scores[anomalous], s=28, marker="x", c="tab:red", label="labelled anomalous",
+                   zorder=3)
+    if flagged.any():
+        ax.scatter(x[flagged], scores[flagged], s=70, facecolors="none", edgecolors="tab:orange", linewidths=1.4,
+                   label=f"flagged by the detector ({int(flagged.sum())})", zorder=4)
     if unstable.any():
-        ax.scatter(x[unstable], scores[unstable], s=60, facecolors="none", edgecolors="k", label="unstable")
+        ax.scatter(x[unstable], scores[unstable], s=110, marker="s", facecolors="none", edgecolors="k",
+                   label="unstable (flagged)", zorder=4)
+    if threshold is not None:
+        ax.axhline(threshold, color="tab:orange", linestyle="--", linewidth=1.2, zorder=1,
+                   label=f"detector threshold {threshold:.4g}")
+    low, high = float(scores.min()), float(scores.max())
+    k = min(TOP_NAMED, n)
+    column = max(k + 1, int(0.18 * n))  # the names' column starts here, right of the points they name
+    heights, top = label_heights(scores, k, min(column, n - 1), low, high)
+    ax.set_ylim(low - 0.04 * max(high - low, 1e-12), top)
+    ax.set_xlim(0, n + 1)
+    for i in range(k):
+        ax.annotate(f"{rank[i]}. {_shorten(names[i])}", xy=(x[i], scores[i]), xytext=(column, heights[i]),
+                    fontsize=8, va="center", ha="left", fontweight="bold" if flagged[i] else "normal",
+                    color="tab:orange" if flagged[i] else "black",
+                    bbox=dict(boxstyle="square,pad=0.1", facecolor="white", edgecolor="none", alpha=0.85),
+                    arrowprops=dict(arrowstyle="-", color="0.6", linewidth=0.6, shrinkA=2, shrinkB=3), zorder=5)
     ax.set_xlabel("rank (1 = most anomalous)")
     ax.set_ylabel("anomaly score")
-    title = f"{len(scores)} systems screened"
+    title = f"{n} systems screened, {int(flagged.sum())} flagged"
     if metrics:
         over = "" if known.all() else f" over the {int(known.sum())} labelled"
         title += f": ROC-AUC {metrics['roc_auc']:.3f}, AP {metrics['ap']:.3f}{over}"
-    ax.set_title(title)
-    ax.legend(loc="upper right", fontsize=8)
+    ax.set_title(title, fontsize=10)
+    ax.legend(loc="upper right", fontsize=8, framealpha=0.9)
     fig.tight_layout()
-    fig.savefig(path, dpi=100)
+    fig.savefig(path, dpi=110)
     plt.close(fig)

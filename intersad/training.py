@@ -208,7 +208,7 @@ def train_population(
         update_threads: torch's intra-op threads during a population's network updates (default:
             torch's own setting; 0: every core this process may use). The K-fold batched products
             gain from a second thread where one member's small ones do not (cheetah, K = 4, on 2
-            idle cores: 2.47x instead of 2.67x the time of K = 1, README "Training speed"), but on a
+            idle cores: 2.47x instead of 2.67x the time of K = 1, docs/performance.md "Training speed"), but on a
             busy machine a thread spinning for a core slows every call: opt in where cores are free.
 
     Returns: each member's last-iteration metrics.

@@ -4,6 +4,7 @@
     python recipes/intersad_r.py env=virtualtaobao env.weights_dir=DIR      # DIR: VirtualTaobao's model files
     python recipes/intersad_r.py env=cheetah_reward                # robots with a miscalibrated reward sensor
     python recipes/intersad_r.py preset=smoke run_dir=/tmp/smoke
+    python recipes/intersad_r.py -m sen.form=relative,variance run_dir=runs/f   # a run per job: runs/f/0, runs/f/1
 
 Reads top to bottom: config, fleets, models, training of InterSAD-R and its ablation (and the
 label-free choice among a seed's ``train.candidates``), on robot fleets the searched probe
@@ -13,23 +14,18 @@ with ``intersad_t.py``; the two differ in their components.
 """
 
 import functools
+from importlib import import_module
 
 import hydra
-import torch
 from omegaconf import DictConfig, OmegaConf
-from tensordict.nn import TensorDictSequential
-from torchrl.modules import AdditiveGaussianModule
 
-from components import registry
-from components.registry import build, rule
-from components.rra import RRA, env_pull
-from intersad import keys
 from intersad.config import (
     ConfigError,
     batch_fits_fleet,
     boolean,
     checked_overrides,
     choice,
+    deferred,
     enough_test_anomalies,
     integer,
     memory_fits,
@@ -39,37 +35,53 @@ from intersad.config import (
     recipe_rules,
     search_schedule,
     subset,
+    sweep_job,
     train_schedule,
     validate,
 )
-from intersad.evaluation import Method, evaluate, random_probing, tables
-from intersad.features import FEATURE_KINDS
-from intersad.losses import SEN_FORMS, RewardPredictionLoss, SENLoss
-from intersad.replay import make_trajectory_buffer
-from intersad.run import Run, candidate_seed, variants
-from intersad.sensitivity import SignalToNoise
 
-# What each config key may be; checked before anything is built (intersad/config.py).
+
+def part(name: str, **kwargs):  # a part's rule (components/registry.py): a known name, arguments it takes
+    return deferred(lambda: import_module("components.registry").rule(name, **kwargs))
+
+
+def one_of(module: str, name: str):  # choice(*module.name)
+    return deferred(lambda: choice(*getattr(import_module(module), name)))
+
+
+# What each config key may be; checked before anything is built (intersad/config.py). The rules that read
+# the components (torch: seconds) are deferred: checked after every plain key and check passed.
 RULES = {
-    **recipe_rules(features=FEATURE_KINDS), **registry.part_rules(),
+    **recipe_rules(features=one_of("intersad.features", "FEATURE_KINDS")),
     "env.kind": choice("users", "fleet"), "env.horizon": integer(min=1), "env.obs_noise": number(min=0),
     "train.explore_std": number(min=0), "train.candidates": integer(min=1), "anomaly.strengths": numbers(min_len=1),
-    "model.reward_hidden": integer(min=1), "sen.form": choice(*SEN_FORMS), "sen.target": choice("reward", "embedding"),
+    "model.reward_hidden": integer(min=1), "sen.target": choice("reward", "embedding"),
     "sen.relative_eps": number(min=0, open_min=True), "sen.relative_floor": number(min=0),
     "baselines.random": boolean, "baselines.rra": boolean, "baselines.rra_rounds": integer(min=1),
     "baselines.ablations": subset("sen"), "baselines.search": boolean,
+    # deferred: the parts (components/registry.py), and names from modules that import torch
+    "policy": part("policy"), "model.encoder": part("encoder"), "model.decoder": part("decoder"),
+    "test.detector": part("detector"), "baselines.detectors": part("detector", many=True),
+    "sen.form": one_of("intersad.losses", "SEN_FORMS"),
 }
 
 
 def env_part_known(cfg):  # the part the env kind reads: its user simulator, or its reward anomaly
     key, part = ("env.simulator", "users") if cfg.env.kind == "users" else ("env.reward_anomaly", "reward_anomaly")
-    problem = rule(part)(OmegaConf.select(cfg, key))
+    problem = import_module("components.registry").rule(part)(OmegaConf.select(cfg, key))
     if problem:
         return f"{key}={OmegaConf.select(cfg, key)}: {problem}"
 
 
+env_part_known.deferred = True  # reads the registry: checked after the plain rules
+
+
+def system_sizes(cfg):  # one system's sizes, for memory_fits
+    return import_module("components.registry").system_sizes(cfg.env)
+
+
 CHECKS = (enough_test_anomalies, batch_fits_fleet, env_part_known, search_schedule, train_schedule,
-          memory_fits(lambda cfg: registry.system_sizes(cfg.env)))
+          deferred(lambda: memory_fits(system_sizes)))
 CONFIG = dict(config_path="config/intersad_r", config_name="config")
 
 
@@ -77,7 +89,24 @@ CONFIG = dict(config_path="config/intersad_r", config_name="config")
 @hydra.main(**CONFIG, version_base=None)
 @one_line_errors
 def main(cfg: DictConfig) -> None:
+    sweep_job(cfg)  # -m: each job's run_dir is its own, <run_dir>/<job number>
     validate(cfg, RULES, CHECKS)
+
+    # Imports after the config is checked: they take seconds (torch, torchrl, mujoco).
+    import torch
+    from tensordict.nn import TensorDictSequential
+    from torchrl.modules import AdditiveGaussianModule
+
+    from components import registry
+    from components.registry import build
+    from components.rra import RRA, env_pull
+    from intersad import keys
+    from intersad.evaluation import Method, evaluate, random_probing, tables
+    from intersad.losses import RewardPredictionLoss, SENLoss
+    from intersad.replay import make_trajectory_buffer
+    from intersad.run import Run, candidate_seed, variants
+    from intersad.sensitivity import SignalToNoise
+
     run = Run(cfg, kind=cfg.env.name, exp_name=f"intersad_r-{cfg.env.name}")
     env_cfg = cfg.env
 

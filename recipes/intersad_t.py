@@ -3,19 +3,21 @@
     python recipes/intersad_t.py                       # cheetah, the paper's Table II protocol
     python recipes/intersad_t.py body=walker           # any value: key=value (recipes/config/)
     python recipes/intersad_t.py preset=smoke run_dir=/tmp/smoke
+    python recipes/intersad_t.py -m env.horizon=5,10 run_dir=runs/h   # a sweep: a run per job, runs/h/0, runs/h/1
+    intersad compare runs/h                            # the jobs' tables side by side, and compare.png
 
 Reads top to bottom: config, fleets, models, training of InterSAD-T and its ablations, the
 baselines' probing policies, evaluation of every method under one protocol, report. Swap a
 component by changing the line that builds it.
 """
 
+import os
+from importlib import import_module
+from xml.etree import ElementTree
+
 import hydra
-import torch
 from omegaconf import DictConfig, ListConfig, OmegaConf
 
-from components import registry
-from components.registry import build, rule
-from intersad.body_contract import MASS_MODES, RESETS
 from intersad.config import (
     ConfigError,
     batch_fits_fleet,
@@ -23,6 +25,7 @@ from intersad.config import (
     boolean,
     checked_overrides,
     choice,
+    deferred,
     enough_test_anomalies,
     integer,
     interval,
@@ -35,19 +38,19 @@ from intersad.config import (
     search_schedule,
     shown,
     subset,
+    sweep_job,
     text,
     train_schedule,
     validate,
 )
-from intersad.ddpg import train_ddpg
-from intersad.evaluation import Method, evaluate, random_probing, response_spread, tables
-from intersad.fleet import BACKENDS
-from intersad.keys import OBS
-from intersad.losses import SEN_FORMS, ReconstructionLoss, SENLoss
-from intersad.replay import make_trajectory_buffer
-from intersad.run import ABLATIONS, Run, variants
-from intersad.sensitivity import KINDS
-from intersad.workers import ScorePool
+
+
+def part(name: str, **kwargs):  # a part's rule (components/registry.py): a known name, arguments it takes
+    return deferred(lambda: import_module("components.registry").rule(name, **kwargs))
+
+
+def one_of(module: str, name: str):  # choice(*module.name)
+    return deferred(lambda: choice(*getattr(import_module(module), name)))
 
 
 def surrogates(value):
@@ -56,17 +59,19 @@ def surrogates(value):
     if not isinstance(value, (dict, DictConfig)):
         return "must be a mapping {detector's short name: the detector the proxy fits in its place}"
     for key, detector in value.items():
+        registry = import_module("components.registry")
         problem = None if key in registry.DETECTORS else f"unknown detector {key!r}"
-        problem = problem or rule("detector")(detector)
+        problem = problem or registry.rule("detector")(detector)
         if problem:
             return f"{key}: {problem}"
 
 
-# What each config key may be; checked before anything is built (intersad/config.py).
+# What each config key may be; checked before anything is built (intersad/config.py). The rules that read
+# the components (torch: seconds) are deferred: checked after every plain key and check passed.
 FEATURES = ("response", "state", "trajectory")  # no embedding: InterSAD-T's probe is open loop, without an encoder
+KINDS = ("radius", "density", "gear", "damping")  # intersad.sensitivity.KINDS (tests/test_sweeps.py)
 RULES = {
-    **recipe_rules(features=FEATURES), **registry.part_rules(), "env.body": registry.body_rule,
-    "env.mass": choice(*MASS_MODES), "env.reset": choice(*RESETS), "env.backend": choice(*BACKENDS),
+    **recipe_rules(features=FEATURES),
     "env.nthread": optional(integer(min=1)),
     "env.horizon": integer(min=1), "env.tolerance": number(min=0, max=1, open_max=True),
     "test.obs_noise": optional(numbers(min_len=1, min=0)), "test.embedding": boolean,
@@ -75,14 +80,24 @@ RULES = {
     "proxy.validation": integer(min=0),
     "proxy.num_normal": integer(min=2), "proxy.per_group": integer(min=1), "proxy.draws": integer(min=1),
     **{f"proxy.{kind}": optional(interval) for kind in KINDS},
-    "proxy.detectors": rule("detector", many=True), "proxy.surrogates": surrogates, "proxy.seed_offset": integer(min=0),
+    "proxy.seed_offset": integer(min=0),
     "workers": optional(integer(min=1)), "ray.address": optional(text),
-    "train.population": boolean, "sen.form": choice(*SEN_FORMS), "model.normalize_obs": boolean,
+    "train.population": boolean, "model.normalize_obs": boolean,
     "baselines.random": boolean, "baselines.paper_loop": boolean, "baselines.ddpg": boolean,
-    "baselines.ablations": subset(*ABLATIONS), "baselines.ddpg_detector": rule("detector"),
     "baselines.ddpg_iterations": integer(min=1),
     "baselines.ddpg_updates": integer(min=0), "baselines.ddpg_checkpoint_every": integer(min=1),
+    # deferred: the parts (components/registry.py), the body, and names from modules that import torch
+    "policy": part("policy"), "model.encoder": part("encoder"), "model.decoder": part("decoder"),
+    "test.detector": part("detector"), "baselines.detectors": part("detector", many=True),
+    "proxy.detectors": part("detector", many=True), "baselines.ddpg_detector": part("detector"),
+    "proxy.surrogates": deferred(lambda: surrogates),
+    "env.body": deferred(lambda: import_module("components.registry").body_rule),
+    "env.mass": one_of("intersad.body_contract", "MASS_MODES"), "env.reset": one_of("intersad.body_contract", "RESETS"),
+    "env.backend": one_of("intersad.fleet", "BACKENDS"), "sen.form": one_of("intersad.losses", "SEN_FORMS"),
+    "baselines.ablations": deferred(lambda: subset(*import_module("intersad.run").ABLATIONS)),
 }
+
+
 def distinct_test_defects(cfg):
     """Each of ``test.defects`` has a table and files of its own, named by the defect: two of one name are refused."""
     if cfg.test.defects is None:
@@ -99,8 +114,42 @@ def distinct_test_defects(cfg):
         seen[key] = i
 
 
-CHECKS = (enough_test_anomalies, batch_fits_fleet, search_schedule, train_schedule, distinct_test_defects,
-          memory_fits(lambda cfg: registry.system_sizes(cfg.env)))
+def defect_given(cfg):
+    """A body of the user's (an MJCF file) has no shipped defect (a shipped body has its default,
+    components/registry.py DEFAULT_DEFECT): where its fleets need one (the test fleets, unless
+    test.defects names theirs; the training fleet's anomalies or manufacturing spread) it must be given."""
+    body = OmegaConf.to_container(cfg.env, resolve=True)["body"]
+    path = body.get("path") if isinstance(body, dict) else body
+    if not isinstance(path, str) or not path.endswith(".xml") and os.path.sep not in path or not os.path.isfile(path):
+        return None  # a shipped body's name (or a file that is not there: env.body's rule names it)
+    defects = OmegaConf.to_container(cfg.test.defects) if isinstance(cfg.test.defects, ListConfig) else None
+    needs = ([] if defects is not None else ["its test fleets"]) + (
+        ["the training fleet's anomalies (train.anomaly_ratio > 0)"] if cfg.train.anomaly_ratio > 0 else []) + (
+        ["its manufacturing spread (env.tolerance > 0)"] if cfg.env.tolerance > 0 else [])
+    if cfg.env.defect is None and needs:
+        names = [e.get("name") for a in _mjcf(path).iter("actuator") for e in a if e.get("name")]
+        return (f"env.defect: must be given for body={os.path.basename(path)} (a body without a shipped defect), "
+                f"the one {' and '.join(needs)} carry: env.defect=[{{kind: actuator, field: gear, "
+                f"names: [{names[0] if names else 'MOTOR'}], scale: 0.8}}] (a list of edits of geoms, joints, "
+                f"actuators; or a shipped defect's name)")
+    if defects is not None and None in defects:
+        return (f"test.defects={shown(defects)}: entry {defects.index(None)} is null (env.defect's), and "
+                f"body={os.path.basename(path)} has no shipped defect: name each")
+
+
+def _mjcf(path: str) -> ElementTree.Element:  # the file's XML, for the actuators' names a hint gives
+    try:
+        return ElementTree.parse(path).getroot()
+    except (OSError, ElementTree.ParseError):
+        return ElementTree.Element("mujoco")
+
+
+def system_sizes(cfg):  # one system's sizes, for memory_fits
+    return import_module("components.registry").system_sizes(cfg.env)
+
+
+CHECKS = (enough_test_anomalies, batch_fits_fleet, defect_given, search_schedule, train_schedule,
+          distinct_test_defects, deferred(lambda: memory_fits(system_sizes)))
 CONFIG = dict(config_path="config/intersad_t", config_name="config")
 
 
@@ -109,7 +158,22 @@ CONFIG = dict(config_path="config/intersad_t", config_name="config")
 @hydra.main(**CONFIG, version_base=None)
 @one_line_errors
 def main(cfg: DictConfig) -> None:
+    sweep_job(cfg)  # -m: each job's run_dir is its own, <run_dir>/<job number>
     validate(cfg, RULES, CHECKS)
+
+    # Imports after the config is checked: they take seconds (torch, torchrl, mujoco).
+    import torch
+
+    from components import registry
+    from components.registry import build
+    from intersad.ddpg import train_ddpg
+    from intersad.evaluation import Method, evaluate, random_probing, response_spread, tables
+    from intersad.keys import OBS
+    from intersad.losses import ReconstructionLoss, SENLoss
+    from intersad.replay import make_trajectory_buffer
+    from intersad.run import Run, variants
+    from intersad.workers import ScorePool
+
     run = Run(cfg, kind=cfg.body.name, exp_name=f"intersad_t-{cfg.body.name}")
 
     # Fleets: the training fleet is probed B systems at a time; each test repeat is a new fleet.

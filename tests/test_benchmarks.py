@@ -1,4 +1,4 @@
-"""The benchmark scripts at tiny sizes: they run and their last line carries the keys the README names.
+"""The benchmark scripts at tiny sizes: they run and their last line carries the keys docs/performance.md names.
 
 They run as subprocesses, on the package as it is on disk, so they are kept apart from the modules'
 own tests (a mutation run, tests/mutation.py, would run them without effect for every mutant).
@@ -15,7 +15,7 @@ ROOT = Path(__file__).resolve().parents[1]
 
 
 def test_the_fleet_benchmark_prints_its_json_last():
-    """benchmarks/fleet_step.py at a tiny size: the last line carries every key the README names."""
+    """benchmarks/fleet_step.py at a tiny size: the last line carries every key docs/performance.md names."""
     out = subprocess.run([sys.executable, "benchmarks/fleet_step.py", "--systems", "8", "--steps", "12",
                           "--reference-steps", "3", "--rounds", "2"],
                          cwd=ROOT, capture_output=True, text=True, check=True)
@@ -27,7 +27,8 @@ def test_the_fleet_benchmark_prints_its_json_last():
 
 
 def test_the_training_speed_benchmark_prints_its_json_last():
-    """benchmarks/train_step.py at a tiny size: the keys the README names, a floor under the loop, bad sizes refused."""
+    """benchmarks/train_step.py at a tiny size: the keys docs/performance.md names, a floor under the loop, bad sizes
+    refused."""
     run = [sys.executable, "benchmarks/train_step.py", "--k", "1", "2", "--rounds", "1", "--warmup-iterations", "20",
            "--sen-iterations", "20", "--skip", "10", "--floor-iterations", "5"]
     out = subprocess.run(run, cwd=ROOT, capture_output=True, text=True, check=True)

@@ -63,16 +63,20 @@ def test_intersad_t_smoke(tmp_path):
     # the paper loop trained both seeds as one population, whose own checkpoint went once theirs were written
     assert results["config"]["train"]["population"] is True
     assert not list((tmp_path / "checkpoints").glob("**/population_*/checkpoint.pt"))
-    # metric names are path-safe: "w/o" does not split a method's CSV folder (or its wandb panel)
+    # metric names are path-safe (tracking.metric_path): "w/o" does not split a method's CSV folder (or its
+    # wandb panel), and no folder has spaces or parentheses; each is its method's checkpoint folder's name
     scalars = next((tmp_path / "logs").glob("*/scalars"))
-    assert (scalars / "InterSAD-T w-o SEN" / "seed3" / "loss_reconstruction.csv").exists()
-    assert (scalars / "DDPG" / "seed0" / "return.csv").exists() and not (scalars / "InterSAD-T w").exists()
-    assert (scalars / "eval" / "InterSAD-T w-o ERM" / "roc_auc_mean.csv").exists()
+    assert (scalars / "intersad_t_w_o_sen" / "seed3" / "loss_reconstruction.csv").exists()
+    assert (scalars / "ddpg" / "seed0" / "return.csv").exists() and not (scalars / "InterSAD-T w").exists()
+    assert (scalars / "eval" / "intersad_t_w_o_erm" / "roc_auc_mean.csv").exists()
+    assert all((d / "intersad_t_paper_loop" / "seed0").is_dir() for d in (scalars, tmp_path / "checkpoints"))
+    assert not [p for p in scalars.rglob("*") if set(p.name) & set(" ()/[]")]
     for path in scalars.rglob("*.csv"):  # each a table with its header once, then (step, value) rows
         header, *rows = path.read_text().splitlines()
         assert header == "step,value" and rows and all(len(r.split(",")) == 2 and r[0].isdigit() for r in rows), path
     assert results["config"]["body"]["name"] == "cheetah"
     assert "| InterSAD-T |" in proc.stdout  # the markdown table is printed
+    assert proc.stdout.strip() in (tmp_path / "intersad_t.log").read_text()  # and what was printed is in the run log
     assert (tmp_path / "roc.png").stat().st_size > 0
     assert (tmp_path / "checkpoints" / "intersad_t" / "seed0" / "checkpoint.pt").exists()
     # the checkpoint scores a new fleet without retraining
@@ -93,7 +97,8 @@ def test_intersad_r_smoke(tmp_path):
         check_summary(r["methods"], R_METHODS)
     assert (tmp_path / "roc_fake_click_ratio0.01.png").exists()
     logs = {p: p.read_text() for p in (tmp_path / "logs").rglob("*.csv") if "/time/" not in str(p)}
-    assert any("/eval_fake_click_ratio0.01/" in str(p) for p in logs)
+    assert any("/eval_fake_click_ratio0_01/" in str(p) for p in logs)
+    assert (tmp_path / "summary.png").stat().st_size > 1000  # the three ratios in one figure
     run_recipe("intersad_r.py", "preset=smoke", f"run_dir={tmp_path}")  # a rerun of a finished run: every log once
     assert {p: p.read_text() for p in logs} == logs
 

@@ -59,7 +59,12 @@ def test_the_framework_never_imports_the_components():
     """intersad/ is the framework: it takes built objects; names resolve in components/registry.py."""
     offenders = []
     for path in sorted((ROOT / "intersad").glob("*.py")):
-        for node in ast.walk(ast.parse(path.read_text())):
+        tree = ast.parse(path.read_text())
+        # the one exception, the library face (intersad.make_fleet, load_method...): it imports components/
+        # lazily, inside functions run on attribute access, never at `import intersad` (tests/test_library.py);
+        # so only its module-level statements are read. Every other module keeps the rule throughout.
+        nodes = tree.body if path.name == "__init__.py" else ast.walk(tree)
+        for node in nodes:
             names = ([a.name for a in node.names] if isinstance(node, ast.Import) else
                      [node.module or ""] if isinstance(node, ast.ImportFrom) else [])
             offenders += [f"{path.name}:{node.lineno} {n}" for n in names if n.split(".")[0] == "components"]
@@ -83,7 +88,7 @@ def test_a_user_body_and_defect_train_and_screen_from_files_only(tmp_path):
     screened = run(INTERSAD, "screen", checkpoint, fleet, "--out", tmp_path / "screen", "--top", "6")
     assert screened.returncode == 0, screened.stderr[-3000:]
     rows = scores_csv(tmp_path / "screen" / "scores.csv")
-    assert list(rows[0]) == ["system", "score", "rank", "unstable", "label"] and len(rows) == 60
+    assert list(rows[0]) == ["system", "score", "rank", "flagged", "unstable", "label"] and len(rows) == 60
     assert {r["system"] for r in rows[:6]} == {f"heavy_{i}" for i in range(6)}  # the top ranks hold the defective
     assert (tmp_path / "screen" / "ranking.png").stat().st_size > 0
     auc = float(screened.stdout.split("roc_auc=")[1].split()[0])
@@ -97,7 +102,7 @@ def test_a_user_body_and_defect_train_and_screen_from_files_only(tmp_path):
     screened = run(INTERSAD, "screen", checkpoint, robots, "--out", tmp_path / "screen_dir")
     assert screened.returncode == 0, screened.stderr[-3000:]
     rows = scores_csv(tmp_path / "screen_dir" / "scores.csv")
-    assert list(rows[0]) == ["system", "score", "rank", "unstable"] and "roc_auc" not in screened.stdout
+    assert list(rows[0]) == ["system", "score", "rank", "flagged", "unstable"] and "roc_auc" not in screened.stdout
     assert {r["system"] for r in rows[:2]} == {"robot03", "robot08"}
 
     # a robot with an extra part cannot be probed in the same batch: refused in one line, with the reason
@@ -156,3 +161,60 @@ def test_a_body_file_on_the_command_line_becomes_the_mjcf_preset(monkeypatch, tm
     body_files(lambda: seen.update(argv=list(sys.argv)))()
     assert seen["argv"][1:] == ["body=mjcf", f"env.body={Path('robots/arm.xml').resolve()}", "body.name=arm",
                                 "preset=smoke"]
+
+
+def _arm_fleet(tmp_path, n=40):
+    import torch
+
+    from intersad.evaluation import Method
+    from intersad.probes import OpenLoopSequence
+
+    heavy = [{"kind": "geom", "field": "density", "names": ["lower_geom"], "scale": 3.0}]  # HEAVY_FOREARM
+    fleet = registry.make_fleet({"body": str(write_arm(tmp_path / "arm.xml")), "defect": heavy, "horizon": 5},
+                                num_systems=n, anomaly_ratio=0.1, seed=0)
+    probe = OpenLoopSequence(torch.linspace(-1, 1, 10).reshape(5, 2))
+    return fleet, Method("probe", probe, registry.build("detector", "iforest"), "response")
+
+
+def test_flagged_systems_are_exactly_those_the_detector_scores_above_its_threshold(tmp_path):
+    from intersad import evaluation, keys
+    from intersad.screening import screen
+
+    fleet, method = _arm_fleet(tmp_path)
+    found = screen(fleet, method, tmp_path / "out", names=[f"arm{i:02d}" for i in range(40)],
+                   labels=fleet.labels.tolist())
+    rows = scores_csv(tmp_path / "out" / "scores.csv")
+    assert list(rows[0]) == ["system", "score", "rank", "flagged", "unstable", "label"]
+    threshold, scores = found["threshold"], found["scores"]
+    assert threshold is not None and not found["unstable"].any()
+    np.testing.assert_array_equal(found["flagged"], scores > threshold)  # the detector's own labels_, same fit
+    assert found["flagged"].sum() == 4  # iforest's contamination=0.1 of 40
+    above = {f"arm{i:02d}" for i in np.flatnonzero(scores > threshold)}
+    assert {r["system"] for r in rows if r["flagged"] == "1"} == above
+    assert all(r["flagged"] == "1" for r in rows[:4]) and all(r["flagged"] == "0" for r in rows[4:])  # the top ranks
+    # the scores are the test protocol's (evaluation.score): flagging refits nothing, changes nothing
+    fleet.set_seed(0)
+    td = evaluation.probe(fleet, method.policy(0))
+    order = td[keys.SYSTEM_INDEX][:, 0].numpy()  # probing slot -> system
+    np.testing.assert_allclose(found["scores"][order], evaluation.score(td, method, 0)[1])
+
+
+def test_an_unlabelled_fleet_gets_its_ranking_figure_and_flags(tmp_path):
+    from intersad.screening import screen
+
+    fleet, method = _arm_fleet(tmp_path, n=30)
+    found = screen(fleet, method, tmp_path / "out", names=[f"=robot {i}" for i in range(30)])
+    assert (tmp_path / "out" / "ranking.png").stat().st_size > 1000 and found["metrics"] is None
+    rows = scores_csv(tmp_path / "out" / "scores.csv")
+    assert list(rows[0]) == ["system", "score", "rank", "flagged", "unstable"]  # no label column
+    assert rows[0]["system"].startswith("'=robot")  # still never a formula
+    assert sum(r["flagged"] == "1" for r in rows) == found["flagged"].sum() == 3
+
+
+def test_the_names_column_of_ranking_png_sits_above_the_points_right_of_it():
+    from intersad.screening import label_heights
+
+    scores = np.sort(np.random.default_rng(0).normal(size=200))[::-1]
+    heights, top = label_heights(scores, 10, 36, scores.min(), scores.max())
+    assert len(heights) == 10 and np.all(np.diff(heights) < 0) and heights.min() > scores[36] and top > heights.max()
+    assert (top - heights.min()) >= 0.5 * (top - scores.min()) - 1e-9  # half the axis for the names

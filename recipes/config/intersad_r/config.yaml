@@ -6,7 +6,8 @@ defaults:
   - preset: full
 
 seed: 0
-run_dir: runs/intersad_r/${env.name}-${now:%Y%m%d-%H%M%S}  # pass run_dir=DIR again to resume
+run_dir: runs/intersad_r/${env.name}-${now:%Y%m%d-%H%M%S}  # pass run_dir=DIR again to resume; with -m, each
+                       # job's is DIR/<job number> (hydra.sweep below)
 progress: true
 torch_threads: 1       # intra-op threads of torch (small networks: 1 is fastest)
 
@@ -82,5 +83,12 @@ logger:
 hydra:
   run:
     dir: ${run_dir}
+  sweep:               # -m: each job runs in <run_dir>/<job number>, its run_dir (intersad compare <run_dir>)
+    dir: ${run_dir}
+    subdir: ${hydra.job.num}
   job:
     chdir: false
+  job_logging:
+    loggers:
+      absl:            # dm_control's INFO lines as the recipe imports it (its renderer, MuJoCo's version)
+        level: WARNING

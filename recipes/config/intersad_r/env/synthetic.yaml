@@ -12,8 +12,8 @@ env:
   anomaly_name: fake_click_ratio
   anomaly_strengths: [0.005, 0.01, 0.015]
 sen:
-  relative_floor: 1.0e-2  # = relative_eps: a page nobody clicks scores 1 (README, InterSAD-R)
+  relative_floor: 1.0e-2  # = relative_eps: a page nobody clicks scores 1 (docs/results.md, InterSAD-R)
 train:                    # and a closer reward model than VirtualTaobao's, trained longer
   lr_model: 1.0e-3
   iterations: 2000
-  batch_size: 128         # SEN's spread over 128 users a step, not 32: they respond more alike (README)
+  batch_size: 128         # SEN's spread over 128 users a step, not 32: they respond more alike (docs/results.md)

@@ -12,4 +12,4 @@ env:
   anomaly_name: fake_click_ratio
   anomaly_strengths: [0.005, 0.01, 0.015]
 train:
-  candidates: 4          # some initialisations end where users barely click: keep the best of 4 (README)
+  candidates: 4          # some initialisations end where users barely click: keep the best of 4 (docs/results.md)

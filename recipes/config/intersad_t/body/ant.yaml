@@ -13,10 +13,10 @@ train:
   iterations: 1000
   warmup: 300
 search:
-  generations: 60     # 80 coordinates (10 steps x 8 actuators); 20 -> 40 -> 60: .966 -> .979 -> .985 over 4 seeds (README Table II)
+  generations: 60     # 80 coordinates (10 steps x 8 actuators); 20 -> 40 -> 60: .966 -> .979 -> .985 over 4 seeds (docs/results.md, Table II)
 # The proxy's ranges, calibrated so that random sequences reveal each kind at a median ROC-AUC of ~.7:
 # config.yaml's generic ranges widened on a log scale by 4 / 1.3 / 1 / 0.75 (radius / density / gear /
-# damping), read off python benchmarks/calibrate_proxy.py --body ant (README "A calibrated proxy").
+# damping), read off python benchmarks/calibrate_proxy.py --body ant (docs/results.md, "A calibrated proxy").
 proxy:
   radius: [0.815, 1.216]
   density: [0.748, 1.337]

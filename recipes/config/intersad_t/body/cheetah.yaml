@@ -14,7 +14,7 @@ train:
   warmup: 1000
 # The proxy's ranges, calibrated so that random sequences reveal each kind at a median ROC-AUC of ~.7:
 # config.yaml's generic ranges widened on a log scale by 4 / 1.5 / 1 / 0.5 (radius / density / gear /
-# damping), read off python benchmarks/calibrate_proxy.py --body cheetah (README "A calibrated proxy").
+# damping), read off python benchmarks/calibrate_proxy.py --body cheetah (docs/results.md, "A calibrated proxy").
 proxy:
   radius: [0.815, 1.216]
   density: [0.715, 1.40]

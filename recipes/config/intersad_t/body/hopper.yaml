@@ -14,7 +14,7 @@ train:
   warmup: 500
 # The proxy's ranges, calibrated so that random sequences reveal each kind at a median ROC-AUC of ~.7:
 # config.yaml's generic ranges widened on a log scale by 4.5 / 1.8 / 1.25 / 3.5 (radius / density / gear /
-# damping), read off python benchmarks/calibrate_proxy.py --body hopper (README "A calibrated proxy").
+# damping), read off python benchmarks/calibrate_proxy.py --body hopper (docs/results.md, "A calibrated proxy").
 proxy:
   radius: [0.794, 1.245]
   density: [0.669, 1.494]

@@ -14,7 +14,7 @@ train:
   warmup: 1000
 # The proxy's ranges, calibrated so that random sequences reveal each kind at a median ROC-AUC of ~.7:
 # config.yaml's generic ranges widened on a log scale by 2.7 / 1.4 / 1.1 / 2.3 (radius / density / gear /
-# damping), read off python benchmarks/calibrate_proxy.py --body walker (README "A calibrated proxy").
+# damping), read off python benchmarks/calibrate_proxy.py --body walker (docs/results.md, "A calibrated proxy").
 proxy:
   radius: [0.871, 1.141]
   density: [0.732, 1.367]
