@@ -1,6 +1,7 @@
 """How visible a defect is to random probing: ROC-AUC of one shared random sequence, over many sequences.
 
     python benchmarks/calibrate_defects.py                                   # every defect of UNSEEN_DEFECTS
+    python benchmarks/calibrate_defects.py --set single_part                 # the single-part defect set
     python benchmarks/calibrate_defects.py --defects weak_back_actuators_cheetah --sequences 8
     python benchmarks/calibrate_defects.py --body cheetah \\
         --defect '[{"kind": "actuator", "field": "gear", "names": ["bthigh"], "scale": 0.8}]'   # a candidate
@@ -16,8 +17,9 @@ or ocsvm) scores the recipe's feature (``--feature``, default ``response``: the 
 Prints one line per defect (median, best and worst ROC-AUC over the sequences); the last line is a
 JSON object with every sequence's ROC-AUC.
 
-This is how the unseen-defect set of ``components/defects.py`` was calibrated: each defect's median
-sits in .6-.8, visible to a lucky random probe but far from trivial.
+This is how the defect sets of ``components/defects.py`` were calibrated: each unseen defect's median
+sits in .6-.8, each single-part defect's in .60-.75 with a best >= .80: visible to a lucky random
+probe but far from trivial.
 """
 
 from __future__ import annotations
@@ -37,7 +39,7 @@ from sklearn.metrics import roc_auc_score
 sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 
 from components import registry  # noqa: E402
-from components.registry import DEFAULT_DEFECT, DEFECTS, UNSEEN_DEFECTS  # noqa: E402
+from components.registry import DEFAULT_DEFECT, DEFECT_SETS, DEFECTS  # noqa: E402
 from intersad import keys  # noqa: E402
 from intersad.evaluation import Method, probe, score  # noqa: E402
 from intersad.probes import SharedRandomSequence  # noqa: E402
@@ -75,7 +77,8 @@ def aucs(body: str, defect: Defect, sequences: int, systems: int, anomaly_ratio:
 def main(argv=None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--defects", nargs="*", default=None,
-                        help="names in UNSEEN_DEFECTS or shipped thick defects (default: all of UNSEEN_DEFECTS)")
+                        help="names in a defect set or shipped thick defects (default: all of --set)")
+    parser.add_argument("--set", default="unseen", choices=sorted(DEFECT_SETS), help="the defect set (default: unseen)")
     parser.add_argument("--body", default=None, help="with --defect: the body of the candidate")
     parser.add_argument("--defect", default=None, help="a candidate defect as JSON: a list of edits "
                         "{kind, field, names, value|add|scale} or {name, mass, edits}")
@@ -98,8 +101,9 @@ def main(argv=None) -> dict:
         defect = defect_from_config(json.loads(args.defect), name="candidate")
         todo = {defect.name: (args.body, defect)}
     else:
-        known = dict(UNSEEN_DEFECTS) | {name: (body, DEFECTS[name]) for body, name in DEFAULT_DEFECT.items()}
-        names = list(UNSEEN_DEFECTS) if not args.defects else args.defects
+        known = {n: v for named in DEFECT_SETS.values() for n, v in named.items()} | {
+            name: (body, DEFECTS[name]) for body, name in DEFAULT_DEFECT.items()}
+        names = list(DEFECT_SETS[args.set]) if not args.defects else args.defects
         unknown = [n for n in names if n not in known]
         if unknown:
             parser.error(f"unknown defects {unknown}; known: {sorted(known)}")

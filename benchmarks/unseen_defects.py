@@ -1,10 +1,11 @@
-"""InterSAD-T and the random-probing baselines on the unseen-defect set, one recipe run per body.
+"""InterSAD-T and the random-probing baselines on a defect set (unseen or single-part), one recipe run per body.
 
     python benchmarks/unseen_defects.py --root runs/unseen -- train.seeds=4          # every defect, full protocol
+    python benchmarks/unseen_defects.py --set single_part --root runs/single -- train.seeds=4
     python benchmarks/unseen_defects.py --root /tmp/unseen --defects weak_back_actuators_cheetah \
         damped_knees_walker -- preset=smoke                                          # overrides after --
 
-For each body of ``components.registry.UNSEEN_DEFECTS`` this runs, in turn,
+For each body of the set (``components.registry.DEFECT_SETS``, ``--set``, default unseen) this runs, in turn,
 
     python recipes/intersad_t.py body=<body> 'test.defects=[<its defects>]' baselines.ddpg=false \
         baselines.paper_loop=false run_dir=<root>/<body> [overrides]
@@ -30,7 +31,7 @@ from pathlib import Path
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-from components.registry import UNSEEN_DEFECTS  # noqa: E402
+from components.registry import DEFECT_SETS  # noqa: E402
 
 RS_ROWS = ("RS-iForest", "RS-LOF", "RS-OCSVM")
 ROWS = ("InterSAD-T", "RS-selected")
@@ -73,16 +74,18 @@ def main(argv=None) -> dict:
     argv = argv[:argv.index("--")] if "--" in argv else argv
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--root", required=True, help="run directories go to ROOT/<body>")
-    parser.add_argument("--defects", nargs="*", default=None, help="names in UNSEEN_DEFECTS (default: all)")
+    parser.add_argument("--set", default="unseen", choices=sorted(DEFECT_SETS), help="the defect set (default: unseen)")
+    parser.add_argument("--defects", nargs="*", default=None, help="names in the set (default: all)")
     parser.add_argument("--rerun", action="store_true", help="run again where ROOT/<body>/results.json exists")
     args = parser.parse_args(argv)
-    names = list(UNSEEN_DEFECTS) if not args.defects else args.defects
-    unknown = [n for n in names if n not in UNSEEN_DEFECTS]
+    chosen = DEFECT_SETS[args.set]
+    names = list(chosen) if not args.defects else args.defects
+    unknown = [n for n in names if n not in chosen]
     if unknown:
-        parser.error(f"unknown defects {unknown}; known: {sorted(UNSEEN_DEFECTS)}")
+        parser.error(f"unknown defects {unknown} of --set {args.set}; known: {sorted(chosen)}")
     by_body: dict[str, list[str]] = {}
     for name in names:
-        by_body.setdefault(UNSEEN_DEFECTS[name][0], []).append(name)
+        by_body.setdefault(chosen[name][0], []).append(name)
 
     root = Path(args.root)
     rows = {}

@@ -10,6 +10,7 @@
   of each leg) radius .08 -> .088.
 
 UNSEEN (below): defects that are not radius changes, for measuring generalisation only.
+SINGLE_PART (below): defects of one part (one actuator, joint or geom, or one limb), likewise.
 
 Mass follows the fleet's ``mass`` setting (density-consistent by default: thicker is heavier).
 """
@@ -57,4 +58,33 @@ UNSEEN = [  # (body, defect)
     ("ant", Defect(actuator_gear(["front_left_hip", "front_left_ankle"], scale=0.8), name="weak_front_left_leg_ant")),
     ("ant", Defect(joint_damping(["back_right_hip", "back_right_ankle", "back_left_hip", "back_left_ankle"], scale=1.7),
                    name="damped_back_legs_ant")),
+]
+
+# ------------------------------------------------------------------------ single-part defect set
+# A real fleet's defects are mostly local: one worn motor, one stiff joint, one heavier limb. Each
+# defect below edits one element (or the three geoms of one ant leg), for measuring generalisation
+# only, like UNSEEN. Calibrated as UNSEEN is, to what one shared random sequence reveals (RS-iForest
+# on the response, 1000 systems, 10% defective, the body's preset noise; 20 sequences): a median of
+# .60-.75 and a best of >= .80, `python benchmarks/calibrate_defects.py --set single_part`. The
+# measured median / best of each is in the comment beside it.
+SINGLE_PART = [  # (body, defect)
+    ("cheetah", Defect(actuator_gear(["bthigh"], scale=0.8), name="weak_bthigh_cheetah")),  # .685 / .888
+    ("cheetah", Defect(joint_damping(["fshin"], scale=1.85), name="damped_fshin_cheetah")),  # .730 / .899
+    ("cheetah", Defect(joint_stiffness(["ffoot"], scale=1.5), name="stiff_ffoot_cheetah")),  # .696 / .925
+    ("cheetah", Defect(geom_density(["bthigh"], scale=2.15), name="heavy_bthigh_cheetah")),  # .732 / .811
+    ("walker", Defect(actuator_gear(["left_knee"], scale=0.8), name="weak_left_knee_walker")),  # .605 / .878
+    ("walker", Defect(joint_damping(["right_hip"], add=0.5), name="damped_right_hip_walker")),  # .647 / .956
+    ("walker", Defect(geom_radius(["right_thigh"], scale=1.3), name="thick_right_thigh_walker")),  # .741 / .938
+    ("walker", Defect(geom_density(["left_foot"], scale=3.3), name="heavy_left_foot_walker")),  # .616 / .921
+    ("hopper", Defect(geom_density(["calf"], scale=4.0), name="heavy_calf_hopper")),  # .612 / .814
+    ("hopper", Defect(joint_stiffness(["knee"], add=14.0), name="stiff_knee_hopper")),  # .666 / .893
+    ("hopper", Defect(actuator_gear(["ankle"], scale=0.55), name="weak_ankle_hopper")),  # .668 / .802
+    ("hopper", Defect(joint_damping(["hip"], scale=10.0), name="damped_hip_hopper")),  # .652 / .905
+    ("ant", Defect(actuator_gear(["back_left_hip"], scale=0.78), name="weak_back_left_hip_ant")),  # .718 / .826
+    ("ant", Defect(joint_damping(["front_right_ankle"], scale=3.0),
+                   name="damped_front_right_ankle_ant")),  # .631 / .827
+    ("ant", Defect(geom_radius(["front_left_ankle_geom"], scale=1.3),
+                   name="thick_front_left_ankle_ant")),  # .723 / .901
+    ("ant", Defect(geom_density([f"back_right_{part}_geom" for part in ("aux", "leg", "ankle")], scale=1.7),
+                   name="heavy_back_right_leg_ant")),  # .716 / .898
 ]

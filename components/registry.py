@@ -48,7 +48,12 @@ DEFAULT_DEFECT: dict[str, str] = {"cheetah": "thick_cheetah", "walker": "thick_w
                                   "quadruped": "thick_quadruped", "ant": "thick_ant"}
 #: the unseen-defect set (``components/defects.py``): name -> (body, defect)
 UNSEEN_DEFECTS: dict[str, tuple[str, Defect]] = {d.name: (body, d) for body, d in defects.UNSEEN}
-DEFECTS: dict[str, Defect] = {**{d.name: d for d in defects.THICK}, **{n: d for n, (_, d) in UNSEEN_DEFECTS.items()}}
+#: the single-part defect set (``components/defects.py``): name -> (body, defect)
+SINGLE_PART_DEFECTS: dict[str, tuple[str, Defect]] = {d.name: (body, d) for body, d in defects.SINGLE_PART}
+#: the defect sets the benchmarks run (``--set``): name -> {defect name: (body, defect)}
+DEFECT_SETS: dict[str, dict[str, tuple[str, Defect]]] = {"unseen": UNSEEN_DEFECTS, "single_part": SINGLE_PART_DEFECTS}
+DEFECTS: dict[str, Defect] = {**{d.name: d for d in defects.THICK},
+                              **{n: d for named in DEFECT_SETS.values() for n, (_, d) in named.items()}}
 
 #: name -> a class, or "module:Class" for an optional package's (imported when used)
 DETECTORS: dict[str, type | str] = {

@@ -292,6 +292,25 @@ def test_unseen_defects_are_not_radius_changes_and_fit_their_body():
         assert {d for d in fleet.systems if d is not None} == {defect}
 
 
+def test_single_part_defects_edit_one_part_of_their_body():
+    """Four or more per body, each one edit of one element (or of the geoms of one ant leg)."""
+    from components.registry import BODIES, DEFECTS, SINGLE_PART_DEFECTS
+
+    per_body = {}
+    for name, (body, defect) in SINGLE_PART_DEFECTS.items():
+        per_body[body] = per_body.get(body, 0) + 1
+        assert defect.name == name and DEFECTS[name] is defect
+        [edit] = defect.edits
+        assert len(edit.names) == 1 or len({n.rsplit("_", 2)[0] for n in edit.names}) == 1, name  # one limb
+        normal, model = BODIES[body].compile(), BODIES[body].compile(defect)
+        changed = [f for f in ("actuator_gear", "dof_damping", "jnt_stiffness", "body_mass", "geom_size")
+                   if not np.array_equal(getattr(normal, f), getattr(model, f))]
+        assert changed, f"{name} changes nothing on {body}"
+        fleet = registry.make_fleet(body, num_systems=10, anomaly_ratio=0.2, defect=name)
+        assert {d for d in fleet.systems if d is not None} == {defect}
+    assert {body: n >= 4 for body, n in per_body.items()} == dict.fromkeys(("cheetah", "walker", "hopper", "ant"), True)
+
+
 def test_unseen_defect_on_the_wrong_body_names_it():
     message = r"defect 'weak_right_leg_walker' on cheetah: entry 0: .*no actuator named 'right_hip'"
     with pytest.raises(DefectError, match=message):
