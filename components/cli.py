@@ -36,7 +36,7 @@ from omegaconf import OmegaConf
 
 from components import registry
 from intersad.checkpoint import load_checkpoint
-from intersad.config import ArgumentParser, ConfigError, human_bytes, one_line_errors, physical_memory, system_bytes
+from intersad.config import ArgumentParser, ConfigError, fleet_too_big, one_line_errors
 from intersad.evaluation import Method
 from intersad.fleet import FleetEnv, compile_system
 from intersad.screening import screen
@@ -143,8 +143,7 @@ def load_fleet(path: str | os.PathLike, env: dict, seed: int = 0
         except (ValueError, FileNotFoundError, KeyError, TypeError) as e:
             raise ConfigError(f"body={spec.get('body', body_value)}: {e}") from e
         systems, names, labels, owner = [], [], [], {}
-        obs, act, physics = registry.system_sizes({**settings, "body": body})
-        each, total = system_bytes(env.get("horizon", 1), obs, act, physics), 0
+        sizes, total = registry.system_sizes({**settings, "body": body}), 0
         for i, entry in enumerate(spec["systems"]):
             where = f"systems[{i}]"
             entry = {} if entry is None else entry
@@ -157,10 +156,9 @@ def load_fleet(path: str | os.PathLike, env: dict, seed: int = 0
             if not isinstance(repeat, int) or isinstance(repeat, bool) or repeat < 1:
                 raise ConfigError(f"{where}.repeat={repeat}: must be an int >= 1")
             total += repeat
-            if total * each > physical_memory():
-                raise ConfigError(f"{where}.repeat={repeat}: {total} systems would hold at least "
-                                  f"{human_bytes(total * each)} in memory, more than this machine's "
-                                  f"{human_bytes(physical_memory())}")
+            problem = fleet_too_big(total, env.get("horizon", 1), sizes)
+            if problem:
+                raise ConfigError(f"{where}.repeat={repeat}: {total} systems: {problem}")
             name = entry.get("name", f"system{i}")
             if not isinstance(name, (str, int)) or isinstance(name, bool) or str(name) == "":
                 raise ConfigError(f"{where}.name={name}: must be a non-empty string")

@@ -380,6 +380,15 @@ def system_bytes(horizon: int, obs_dim: int, action_dim: int, physics: int) -> i
     return horizon * 4 * (2 * obs_dim + action_dim + 4) + physics
 
 
+def fleet_too_big(num_systems: int, horizon: int, sizes: tuple[int, int, int]) -> str | None:
+    """What is wrong with probing ``num_systems`` systems of ``sizes`` (observation and action sizes,
+    simulation bytes) at once where they would not fit in this machine's RAM, else None."""
+    need, have = num_systems * system_bytes(horizon, *sizes), physical_memory()
+    if need > have:
+        return (f"the fleet would hold at least {human_bytes(need)} in memory, more than this machine's "
+                f"{human_bytes(have)}")
+
+
 def memory_fits(sizes: Callable[[DictConfig], tuple[int, int, int]]) -> Callable[[DictConfig], str | None]:
     """A check refusing fleet and replay sizes whose memory would exceed this machine's RAM, before
     anything is built (else a run fails allocating after hours of training), naming the largest part.

@@ -24,14 +24,7 @@ from omegaconf import OmegaConf
 from components import registry
 from components.cli import checkpoint_method, detector_option
 from intersad.checkpoint import load_checkpoint
-from intersad.config import (
-    ArgumentParser,
-    ConfigError,
-    human_bytes,
-    one_line_errors,
-    physical_memory,
-    system_bytes,
-)
+from intersad.config import ArgumentParser, ConfigError, fleet_too_big, one_line_errors
 from intersad.features import FEATURE_KINDS
 from intersad.screening import screen
 
@@ -112,11 +105,9 @@ def main(argv=None) -> dict:
     config = resolve_paths(state["config"], started_in(Path(args.checkpoint), state["config"].get("run_dir", "")))
     config = OmegaConf.to_container(OmegaConf.merge(config, *(_setting(config, item) for item in args.set)))
     ratio = config["test"]["anomaly_ratio"] if args.anomaly_ratio is None else args.anomaly_ratio
-    obs, act, physics = registry.system_sizes(config["env"])
-    need, have = args.systems * system_bytes(config["env"]["horizon"], obs, act, physics), physical_memory()
-    if need > have:
-        parser.error(f"--systems={args.systems}: the fleet would hold at least {human_bytes(need)} in memory, more "
-                     f"than this machine's {human_bytes(have)}")
+    problem = fleet_too_big(args.systems, config["env"]["horizon"], registry.system_sizes(config["env"]))
+    if problem:
+        parser.error(f"--systems={args.systems}: {problem}")
     if args.feature:
         config["test"]["feature"] = args.feature
     method = checkpoint_method({**state, "config": config}, detector)
