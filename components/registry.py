@@ -360,8 +360,9 @@ def make_proxy(cfg, seed: int, fresh: int = 0, surrogates: bool = True):
     fitted = detectors(p.detectors)
     stand_ins = {k: build("detector", v) for k, v in p.surrogates.items() if k in fitted} if surrogates else {}
     return SensitivityProxy(body(cfg.env.body), ranges=ranges, num_normal=p.num_normal, per_group=p.per_group,
-                            draws=p.draws, detectors=fitted, surrogates=stand_ins,
-                            feature=cfg.test.feature, seed=p.seed_offset + seed + 1_000_000 * fresh, **protocol)
+                            draws=p.draws, detectors=fitted, surrogates=stand_ins, parts=p.parts,
+                            part_systems=p.part_systems, part_tail=p.part_tail, feature=cfg.test.feature,
+                            seed=p.seed_offset + seed + 1_000_000 * fresh, **protocol)
 
 
 def make_validators(cfg, seed: int) -> list:

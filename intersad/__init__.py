@@ -7,7 +7,8 @@ torch nor MuJoCo; ``intersad.make_fleet`` imports its module then):
 - ``make_fleet(env, **kwargs)``, ``body(value)``, ``defect(value, body_name=None)``,
   ``detector(value)``: a fleet, a body, a defect or a detector by short name, MJCF path or list of
   edits (``components.registry``);
-- ``SensitivityProxy``, ``SignalToNoise``: label-free objectives of a probe (``intersad.sensitivity``);
+- ``SensitivityProxy``, ``PartSensitivity``, ``SignalToNoise``: label-free objectives of a probe
+  (``intersad.sensitivity``);
 - ``search_probe``, ``SearchSchedule``: the probe search (``intersad.probe_search``);
 - ``screen``: probe, rank and write ``scores.csv`` / ``ranking.png`` (``intersad.screening``);
 - ``Method``, ``evaluate``: the test protocol (``intersad.evaluation``); ``detection_metrics``
@@ -90,6 +91,7 @@ _LAZY = {
     "body": "components.registry",
     "defect": "components.registry",
     "SensitivityProxy": "intersad.sensitivity",
+    "PartSensitivity": "intersad.sensitivity",
     "SignalToNoise": "intersad.sensitivity",
     "search_probe": "intersad.probe_search",
     "SearchSchedule": "intersad.probe_search",

@@ -165,6 +165,10 @@ class FleetEnv(SystemsEnv):
             ``MjData`` per probing slot, ~0.2 MB each (a 1000-system fleet: ~210 MB).
         system_ids: each system's index in the whole fleet (for shards; default ``arange(N)``).
         tolerance_seed: seeds the tolerance spread (default ``seed``), so shards rebuild the same systems.
+        paired: ``n``: systems ``i`` and ``i + k n`` start every episode from the same initial state
+            ("dm_control" reset: from the same random draws of the task's reset). A paired design: the
+            response difference of two systems is then their bodies' alone, not their starts'
+            (``intersad.sensitivity.PartSensitivity``). Default: independent starts.
     """
 
     def __init__(
@@ -188,10 +192,13 @@ class FleetEnv(SystemsEnv):
         system_ids: Sequence[int] | None = None,
         tolerance_seed: int | None = None,
         device: str = "cpu",
+        paired: int | None = None,
     ):
         body = _as_body(body)
         systems = [d if isinstance(d, Body) else as_defect(d) for d in systems]
         _check_settings(body, systems, reset, mass, backend, tolerance)
+        if paired is not None and not (isinstance(paired, int) and 1 <= paired):
+            raise ValueError(f"paired={paired!r} must be None or an int >= 1")
         ids = np.arange(len(systems)) if system_ids is None else np.asarray(system_ids, dtype=np.int64)
         tolerance_seed = (0 if seed is None else seed) if tolerance_seed is None else tolerance_seed
         tolerance_of = _spread(systems, tolerance, tolerance_of)
@@ -212,11 +219,12 @@ class FleetEnv(SystemsEnv):
         self._config = dict(body=body, labels=labels.tolist(), num_probe=num_probe, horizon=horizon,
                             obs_noise=obs_noise, reset=reset, mass=mass, tolerance=tolerance, tolerance_of=tolerance_of,
                             control_timestep=control_timestep, backend=backend, seed=seed, nthread=nthread,
-                            tolerance_seed=tolerance_seed, device=device)
+                            tolerance_seed=tolerance_seed, device=device, paired=paired)
         self._qpos0 = np.stack([m.qpos0 for m in models])
         self._paper_adr = paper_joint_qpos(normal, body.paper_joints)
         self._dm_physics: dict[int, object] = {}
         self._rng = np.random.default_rng(0)
+        self.paired = paired
         if backend == "fast":
             nthread = len(os.sched_getaffinity(0)) if nthread is None else int(nthread)
             self._sim = _FastBackend(body, self.layout, models, frame_skip, self.num_probe, nthread)
@@ -280,6 +288,16 @@ class FleetEnv(SystemsEnv):
         return step_backend(self._sim, action)
 
     def _initial_states(self, systems: np.ndarray) -> np.ndarray:
+        if self.paired is not None:  # one draw per pair index, shared by the systems of that index
+            pair = np.asarray(systems) % self.paired
+            if self.reset_mode == "paper":  # the shared draws' offsets from nominal, on each system's nominal pose
+                states = paper_states(np.zeros((self.paired, self._qpos0.shape[1])), self.layout, self._paper_adr,
+                                      self._rng)[pair]
+                states[:, self.layout.qpos] += self._qpos0[systems]
+                return states
+            seeds = self._rng.integers(2**31, size=self.paired)
+            return np.stack([dm_control_state(self.body.dm_task(random=np.random.RandomState(int(seeds[k]))),
+                                              self._reset_physics(i)) for i, k in zip(systems, pair)])
         if self.reset_mode == "paper":
             return paper_states(self._qpos0[systems], self.layout, self._paper_adr, self._rng)
         task = self.body.dm_task(random=np.random.RandomState(int(self._rng.integers(2**31))))

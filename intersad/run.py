@@ -231,23 +231,24 @@ class Run:
         )
 
     def _member(self, variant: Variant, seed: int | None, *, env, policy, model_loss, sen_loss, buffer,
-                on_first_batch=None, select=None, candidate: int = 0) -> Member:
+                on_first_batch=None, select=None, selected=None, candidate: int = 0) -> Member:
         return Member(env=env, policy=policy, model_loss=model_loss, sen_loss=sen_loss if variant.sen else None,
                       buffer=buffer if variant.erm else None,
                       checkpointer=self.checkpointer(variant.name, seed, candidate),
                       name=metric_path(variant.name, _member_part(seed, candidate)),
-                      on_first_batch=on_first_batch, select=select)
+                      on_first_batch=on_first_batch, select=select, selected=selected)
 
     def train(self, variant: Variant, *, env, policy, model_loss, sen_loss, buffer, seed: int | None = None,
-              candidate: int = 0, on_first_batch=None, select=None) -> dict:
+              candidate: int = 0, on_first_batch=None, select=None, selected=None) -> dict:
         """Train one variant, resuming from its checkpoint in this run directory if there is one.
 
         ``on_first_batch(batch)`` runs once on a fresh run's first collected batch (e.g. fitting
-        the encoder's observation normaliser); ``select(policy)`` is ``training.train``'s
-        label-free policy selection, every ``train.select_every`` iterations. ``seed`` (and
+        the encoder's observation normaliser); ``select(policy)`` (or several, with ``selected``) is
+        ``training.train``'s label-free policy selection, every ``train.select_every`` iterations. ``seed`` (and
         ``candidate``, for a seed trained several times) keeps each model's checkpoint apart."""
         m = self._member(variant, seed, env=env, policy=policy, model_loss=model_loss, sen_loss=sen_loss,
-                         buffer=buffer, on_first_batch=on_first_batch, select=select, candidate=candidate)
+                         buffer=buffer, on_first_batch=on_first_batch, select=select, selected=selected,
+                         candidate=candidate)
         return train_population([m], schedule=self._schedule(), logger=self.logger, progress=self.progress)[0]
 
     def train_population(self, variant: Variant, members: dict[int, dict]) -> None:

@@ -94,7 +94,8 @@ class Member:
     checkpointer: Checkpointer | None = None
     name: str = "InterSAD"
     on_first_batch: Callable | None = None
-    select: Callable | None = None
+    select: Callable | dict | None = None
+    selected: dict | None = None
 
     @property
     def modules(self) -> dict:
@@ -115,6 +116,7 @@ def train(
     progress: bool = True,
     on_first_batch=None,
     select=None,
+    selected=None,
 ) -> dict:
     """Train ``policy`` (by ``sen_loss``) and the encoder-decoder inside ``model_loss``.
 
@@ -134,10 +136,15 @@ def train(
             ``evaluation.response_spread`` on normal systems; every ``schedule.select_every``
             iterations after the warm-up it scores the policy, and the best-scoring policy is the
             one kept at the end (SEN can leave a saturated policy on a worse probe than it passed).
+            Several: ``{name: criterion}``, each keeping its own best; the first's is kept in
+            ``policy``, each other's loaded into ``selected[name]`` (a module of the policy's
+            architecture) at the end. The criteria choose among the snapshots of one training: they
+            change nothing of it.
+        selected: ``{name: module}`` for the criteria of ``select`` after its first.
 
     Returns: the last iteration's metrics.
     """
-    member = Member(env, policy, model_loss, sen_loss, buffer, checkpointer, name, on_first_batch, select)
+    member = Member(env, policy, model_loss, sen_loss, buffer, checkpointer, name, on_first_batch, select, selected)
     return train_population([member], schedule=schedule, logger=logger, progress=progress)[0]
 
 
@@ -242,7 +249,8 @@ class _Loop:
         # A ring buffer that wraps overwrites slots a checkpoint still needs: it is saved with its data.
         self.wraps = self.replay and (members[0].buffer.storage.max_size
                                       < schedule.iterations * members[0].env.batch_size.numel())
-        self.best = [{"score": float("inf"), "policy": None, "iteration": None} for _ in members]
+        self.criteria = [_criteria(m) for m in members]
+        self.best = [{c: _UNSELECTED for c in criteria} for criteria in self.criteria]
         self.metrics: list[dict] = [{} for _ in members]
         self.warmup_sen = None  # the warm-up's last SEN forward (its metrics)
 
@@ -255,6 +263,7 @@ class _Loop:
             rewind(self.logger, m.name, start)  # what a killed run logged after its checkpoint is logged again
         remaining = self.schedule.iterations - start
         if remaining <= 0:
+            self.keep_selected()  # a finished run: its choices into the modules of the criteria after the first
             if self.K > 1:
                 _write_members(self.members, saved["members"], self.checkpointer)  # killed after the last save
             return [{} for _ in self.members]
@@ -311,7 +320,7 @@ class _Loop:
         self.nets.pull()
         self.nets.load_optimizer_states(self.model_optim, [s["optimizers"]["model"] for s in states])
         self.nets.load_optimizer_states(self.policy_optim, [s["optimizers"]["policy"] for s in states])
-        self.best = [s.get("extra", {}).get("selection", b) for s, b in zip(states, self.best)]
+        self.best = [{**b, **s.get("extra", {}).get("selection", {})} for s, b in zip(states, self.best)]
         return saved["iteration"], saved
 
     def update(self, name, optimizer, data):
@@ -361,23 +370,27 @@ class _Loop:
             self.select(iteration)
 
     def select(self, iteration: int) -> None:
-        """Label-free policy selection: remember each member's policy that scores lowest on its ``select``."""
+        """Label-free policy selection: remember each member's policy that scores lowest on each of
+        its ``select`` criteria."""
         if not self.members[0].select:
             return
         self.nets.write_back()
         for k, m in enumerate(self.members):
-            score = float(m.select(m.policy))
-            self.metrics[k][f"{m.name}/select"] = score
-            if score < self.best[k]["score"]:
-                self.best[k] = {"score": score, "iteration": iteration,
-                                "policy": {n: v.clone() for n, v in m.policy.state_dict().items()}}
+            for c, (suffix, criterion, _) in self.criteria[k].items():
+                score = float(criterion(m.policy))
+                self.metrics[k][f"{m.name}/select{suffix}"] = score
+                if score < self.best[k][c]["score"]:
+                    self.best[k][c] = {"score": score, "iteration": iteration,
+                                       "policy": {n: v.clone() for n, v in m.policy.state_dict().items()}}
 
     def keep_selected(self) -> None:
         self.nets.write_back()
         for k, m in enumerate(self.members):
-            if self.best[k]["policy"] is not None:
-                m.policy.load_state_dict(self.best[k]["policy"])
-                self.metrics[k][f"{m.name}/selected_iteration"] = self.best[k]["iteration"]
+            for c, (suffix, _, module) in self.criteria[k].items():
+                if self.best[k][c]["policy"] is not None:
+                    (m.policy if module is None else module).load_state_dict(self.best[k][c]["policy"])
+                    self.metrics[k][f"{m.name}/selected_iteration{suffix}"] = self.best[k][c]["iteration"]
+        self.nets.pull()  # a population's stack too: the last save writes it back into the members
 
     def members_mean(self) -> dict:
         """The progress bar's numbers: each metric's mean over the members."""
@@ -443,10 +456,29 @@ def _threads(n: int | None):
         torch.set_num_threads(before)
 
 
+_UNSELECTED = {"score": float("inf"), "policy": None, "iteration": None}
+
+
+def _criteria(member: Member) -> dict[str, tuple[str, Callable, torch.nn.Module | None]]:
+    """``{name: (metric suffix, criterion, where its choice goes)}``: a lone criterion is named
+    "select"; the first's choice goes into the member's policy (None) under the metric names of a
+    lone one, another's into its ``selected`` module, its metrics suffixed ``_<name>``."""
+    select = member.select
+    if select is None:
+        return {}
+    if callable(select):
+        select = {"select": select}
+    names, selected = list(select), dict(member.selected or {})
+    if sorted(selected) != sorted(names[1:]):
+        raise ValueError(f"member {member.name!r}: selected names {sorted(selected)}, the criteria of select after "
+                         f"the first are {names[1:]}: give a module for each of them")
+    return {n: ("" if i == 0 else f"_{n}", select[n], None if i == 0 else selected[n]) for i, n in enumerate(names)}
+
+
 def _check_members(members: list[Member], checkpointer) -> None:
     if not members:
         raise ValueError("train_population needs at least one member")
-    for field in ("sen_loss", "buffer", "checkpointer", "on_first_batch", "select"):
+    for field in ("sen_loss", "buffer", "checkpointer", "on_first_batch", "select", "selected"):
         given = [getattr(m, field) is not None for m in members]
         if any(given) and not all(given):
             raise ValueError(f"members differ in whether they have a {field}: {given}")

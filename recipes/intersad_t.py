@@ -11,6 +11,7 @@ baselines' probing policies, evaluation of every method under one protocol, repo
 component by changing the line that builds it.
 """
 
+import copy
 import os
 from importlib import import_module
 from xml.etree import ElementTree
@@ -69,6 +70,7 @@ def surrogates(value):
 # What each config key may be; checked before anything is built (intersad/config.py). The rules that read
 # the components (torch: seconds) are deferred: checked after every plain key and check passed.
 FEATURES = ("response", "state", "trajectory")  # no embedding: InterSAD-T's probe is open loop, without an encoder
+PROXY_SELECTED = "InterSAD-T (paper loop, proxy-selected)"
 KINDS = ("radius", "density", "gear", "damping")  # intersad.sensitivity.KINDS (tests/test_sweeps.py)
 RULES = {
     **recipe_rules(features=FEATURES),
@@ -80,10 +82,12 @@ RULES = {
     "proxy.validation": integer(min=0),
     "proxy.num_normal": integer(min=2), "proxy.per_group": integer(min=1), "proxy.draws": integer(min=1),
     **{f"proxy.{kind}": optional(interval) for kind in KINDS},
-    "proxy.seed_offset": integer(min=0),
+    "proxy.seed_offset": integer(min=0), "proxy.parts": number(min=0, max=1), "proxy.part_systems": integer(min=2),
+    "proxy.part_tail": number(min=0, max=1, open_min=True),
     "workers": optional(integer(min=1)), "ray.address": optional(text),
     "train.population": boolean, "model.normalize_obs": boolean,
     "baselines.random": boolean, "baselines.paper_loop": boolean, "baselines.ddpg": boolean,
+    "baselines.proxy_selected": boolean,
     "baselines.ddpg_iterations": integer(min=1),
     "baselines.ddpg_updates": integer(min=0), "baselines.ddpg_checkpoint_every": integer(min=1),
     # deferred: the parts (components/registry.py), the body, and names from modules that import torch
@@ -252,6 +256,10 @@ def main(cfg: DictConfig) -> None:
             torch.manual_seed(seed)  # the same networks whether the seed trains alone or in a population
             pi, enc = policy(), build("encoder", cfg.model.encoder, **sizes)
             dec = build("decoder", cfg.model.decoder, **sizes)
+            # the full loop's snapshots are also chosen by the search's proxy (a row of its own): the
+            # policy that best reveals perturbed bodies, where the spread keeps the one that neutralises most
+            by_proxy = cfg.baselines.proxy_selected and variant.sen and variant.erm
+            proxy_pi = copy.deepcopy(pi) if by_proxy else None
             members[seed] = dict(
                 env=train_fleet(seed),
                 policy=pi,
@@ -261,9 +269,13 @@ def main(cfg: DictConfig) -> None:
                                               batch_size=cfg.train.batch_size, seed=seed),
                 on_first_batch=enc.fit_normalizer if cfg.model.normalize_obs else None,
                 # keep the policy under which the (normal) training systems respond most alike
-                select=lambda p, enc=enc, fleet=select_fleet: response_spread(fleet, p, scale=enc.normalizer.scale),
+                select={"spread": lambda p, e=enc, f=select_fleet: response_spread(f, p, scale=e.normalizer.scale),
+                        **({"proxy": lambda p, proxy=proxies[seed][0]: -proxy(p)} if by_proxy else {})},
+                selected={"proxy": proxy_pi} if by_proxy else None,
             )
             methods.append(Method(variant.name, pi, detector, feature, encoder=enc, seed=seed))
+            if by_proxy:
+                methods.append(Method(PROXY_SELECTED, proxy_pi, detector, feature, seed=seed))
             if cfg.test.embedding:  # its encoder's embedding scored too, as the paper's RQ4 compares
                 methods.append(Method(f"{variant.name} [embedding]", pi, detector, "embedding", encoder=enc,
                                       seed=seed, supplementary=True))

@@ -572,3 +572,22 @@ def test_systems_may_be_bodies_of_their_own_with_labels_given():
         FleetEnv(CHEETAH, [CHEETAH, None], tolerance=0.01, tolerance_of=registry.DEFECTS["thick_cheetah"])
     with pytest.raises(ValueError, match="labels: \\(1,\\) entries for 2 systems"):
         FleetEnv(CHEETAH, [CHEETAH, None], labels=[True])
+
+
+@pytest.mark.parametrize("reset", ["paper", "dm_control"])
+def test_a_paired_fleet_starts_systems_of_one_pair_index_alike_and_each_reset_afresh(reset):
+    # dm_control's reset settles each body, so only its random draws are shared: nominal bodies there
+    systems = [None, None, None] + [THICK_CHEETAH if reset == "paper" else None] * 3
+    fleet = FleetEnv(CHEETAH, systems, paired=3, reset=reset, seed=0)
+    fleet.reset()
+    first = fleet.physics_state()[:, fleet.layout.qpos]
+    np.testing.assert_array_equal(first[:3], first[3:])  # the thick bodies start where their pairs do
+    assert np.unique(first[:3], axis=0).shape[0] == 3  # three draws, one per pair index
+    fleet.reset()
+    assert not np.array_equal(fleet.physics_state()[:, fleet.layout.qpos], first)
+    unpaired = FleetEnv(CHEETAH, systems, reset=reset, seed=0)
+    unpaired.reset()
+    assert not np.array_equal(unpaired.physics_state()[:3, unpaired.layout.qpos],
+                              unpaired.physics_state()[3:, unpaired.layout.qpos])
+    with pytest.raises(ValueError, match="paired=0"):
+        FleetEnv(CHEETAH, systems, paired=0)

@@ -437,3 +437,24 @@ def test_a_module_call_does_not_search_sys_path(monkeypatch):
                         classmethod(lambda cls, name, *a, **k: searched.append(name) or find_spec(cls, name, *a, **k)))
     policy(td.clone())
     assert searched == []
+
+
+def test_a_checkpointed_population_keeps_each_members_selected_policy(tmp_path):
+    # the last save writes the population's stack back into the members: it must hold the selection
+    members, seen = [_member(s, tmp_path) for s in (0, 1)], {0: [], 1: []}
+
+    def select(k):
+        def score(p):
+            seen[k].append([x.detach().clone() for x in p.parameters()])
+            return [5.0, 1.0, 3.0][len(seen[k]) - 1]  # the second of three selections is the best
+        return score
+
+    for k, m in enumerate(members):
+        m.select = select(k)
+    train_population(members, schedule=TrainSchedule(**{**SCHEDULE, "checkpoint_every": 4}), progress=False,
+                     checkpointer=Checkpointer(tmp_path / "population", body="cheetah"))
+    for k, m in enumerate(members):
+        saved = Checkpointer(tmp_path / f"seed{k}", body="cheetah").load()["state_dicts"]["policy"]
+        for kept, chosen, stored in zip(m.policy.parameters(), seen[k][1], saved.values()):
+            assert torch.equal(kept, chosen) and torch.equal(stored, chosen)
+        assert not all(torch.equal(a, b) for a, b in zip(seen[k][1], seen[k][2]))  # SEN moved on after it

@@ -23,7 +23,8 @@ from intersad.training import TrainSchedule, train
 
 ROOT = Path(__file__).resolve().parents[1]
 T_METHODS = {"InterSAD-T", "RS-selected", "RS-iForest", "RS-LOF", "RS-OCSVM", "DDPG-iForest",
-             "InterSAD-T (paper loop)", "InterSAD-T w/o SEN", "InterSAD-T w/o ERM"}
+             "InterSAD-T (paper loop)", "InterSAD-T (paper loop, proxy-selected)", "InterSAD-T w/o SEN",
+             "InterSAD-T w/o ERM"}
 R_METHODS = {"InterSAD-R", "RR-iForest", "RR-LOF", "RR-OCSVM", "RRA", "InterSAD-R w/o SEN"}
 SUMMARY = {"roc_auc_mean", "roc_auc_std", "ap_mean", "ap_std"}
 
@@ -154,7 +155,7 @@ def test_intersad_r_on_robots_adds_the_searched_probe(tmp_path):
     for seed in (0, 1):  # each seed's search checkpointed, so a rerun resumes it
         assert (tmp_path / "checkpoints" / "intersad_r_search" / f"seed{seed}" / "search.pt").exists()
     state = load_checkpoint(tmp_path / "checkpoints" / "intersad_r" / "seed0" / "checkpoint.pt")
-    assert state["extra"]["selection"]["iteration"] in (5, 10, 15, 20)  # chosen by the signal-to-noise
+    assert state["extra"]["selection"]["select"]["iteration"] in (5, 10, 15, 20)  # chosen by the signal-to-noise
 
 
 @pytest.mark.slow
@@ -162,7 +163,8 @@ def test_encoder_swap_is_one_override(tmp_path):
     run_recipe("intersad_t.py", "preset=smoke", f"run_dir={tmp_path}", "model.encoder=gru", "baselines.ddpg=false",
                "baselines.random=false", "baselines.ablations=[]", "test.repeats=1")
     results = json.loads((tmp_path / "results.json").read_text())
-    assert set(results["methods"]) == {"InterSAD-T", "InterSAD-T (paper loop)"}
+    assert set(results["methods"]) == {"InterSAD-T", "InterSAD-T (paper loop)",
+                                       "InterSAD-T (paper loop, proxy-selected)"}
     assert results["config"]["model"]["encoder"] == "gru"
 
 

@@ -9,12 +9,14 @@ from pathlib import Path
 import mujoco
 import numpy as np
 import pytest
+import torch
 
 from benchmarks.calibrate_proxy import widened, width_at
+from components import registry
 from components.bodies import CHEETAH
 from components.detectors import LOF, BatchIForest, IForest
-from intersad.probes import SharedRandomSequence
-from intersad.sensitivity import PerturbationRanges, SensitivityProxy, random_perturbation
+from intersad.probes import OpenLoopSequence, SharedRandomSequence
+from intersad.sensitivity import PartSensitivity, PerturbationRanges, SensitivityProxy, body_parts, random_perturbation
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -132,3 +134,53 @@ def test_calibrate_proxy_reads_a_body_file_and_leaves_out_a_kind_it_lacks(tmp_pa
     missing = subprocess.run(args[:3] + [str(tmp_path / "none.xml"), "--obs-noise", "0.01"], capture_output=True,
                              text=True, timeout=300, cwd=ROOT)
     assert missing.returncode == 2 and "none.xml" in missing.stderr
+
+
+# ---------------------------------------------------------------------------- every single part
+def test_body_parts_are_one_element_each_of_every_kind():
+    parts = body_parts(CHEETAH)
+    spec = CHEETAH.spec()
+    assert {n.split("/")[0] for n in parts} == {"gear", "damping", "stiffness", "density", "radius"}
+    assert all(len(e.names) == 1 for e in parts.values())
+    assert sum(n.startswith("gear/") for n in parts) == len(spec.actuators)
+    assert "density/ground" not in parts and "radius/ground" not in parts  # the world's floor does not move
+    # a joint without stiffness gets an additive step
+    hopper = body_parts(registry.body("hopper"))["stiffness/knee"]
+    assert hopper.add is not None and hopper.scale is None
+
+
+def test_part_sensitivity_sees_a_motor_only_when_the_probe_drives_it():
+    kw = dict(num_systems=8, reference=3, obs_noise=0.02, horizon=6, seed=0)
+    parts = PartSensitivity(CHEETAH, **kw)
+    still = OpenLoopSequence(torch.zeros(6, 6))  # no action: no gear can show
+    drive = OpenLoopSequence(torch.zeros(6, 6).index_fill_(1, torch.tensor([0]), 1.0))  # bthigh's motor alone
+    s_still, s_drive = parts.visibility(still), parts.visibility(drive)
+    names = list(parts.parts)
+    gear = [names.index(f"gear/{a}") for a in ("bthigh", "bshin", "fthigh")]
+    assert np.allclose(s_still[gear], 0.0, atol=1e-12)
+    assert s_drive[gear[0]] > 1e3 * max(s_drive[gear[1]], s_drive[gear[2]], 1e-12)
+    scores = parts.scores(drive)
+    assert scores["gear/bthigh"] > 0.9 and abs(parts.scores(still)["gear/bshin"] - 0.5) < 1e-9  # Phi(0)
+    assert 0.5 <= parts(drive) <= 1.0
+    # calibrated on random probing: the reference probes' median visibility reads .7 for every part
+    rebuilt = pickle.loads(pickle.dumps(parts))
+    np.testing.assert_array_equal(rebuilt.reference, parts.reference)
+    np.testing.assert_array_equal(rebuilt.visibility(drive), s_drive)
+
+
+def test_part_sensitivity_calls_the_reference_median_seventy():
+    parts = PartSensitivity(CHEETAH, num_systems=6, reference=1, horizon=4, seed=3)
+    generator = torch.Generator().manual_seed(3)  # the one reference probe, drawn as documented
+    first = OpenLoopSequence(torch.rand(4, 6, generator=generator) * 2 - 1)
+    assert np.allclose(list(parts.scores(first).values()), 0.7)
+
+
+def test_the_proxy_weighs_the_parts_beside_the_groups():
+    probe = SharedRandomSequence(10, 6, seed=0)
+    kw = dict(num_normal=60, per_group=10, draws=1, obs_noise=0.02, seed=4, detectors={"iforest": BatchIForest()})
+    groups = SensitivityProxy(CHEETAH, **kw)
+    both = SensitivityProxy(CHEETAH, parts=0.25, part_systems=6, part_reference=2, **kw)
+    assert both(probe) == pytest.approx(0.75 * groups(probe) + 0.25 * both.part_sensitivity(probe))
+    assert pickle.loads(pickle.dumps(both))(probe) == both(probe)
+    with pytest.raises(ValueError, match="parts=1.5"):
+        SensitivityProxy(CHEETAH, parts=1.5, **kw)

@@ -1,5 +1,7 @@
 """The shared training loop: label-free policy selection, blind to labels, resumable bit for bit."""
 
+import copy
+
 import pytest
 import torch
 from tensordict.nn import TensorDictSequential
@@ -35,6 +37,40 @@ def test_selection_keeps_the_best_scoring_policy(tmp_path):
     saved = Checkpointer(tmp_path, body="cheetah").load()["state_dicts"]["policy"]
     for kept, value in zip(policy.state_dict().values(), saved.values()):
         torch.testing.assert_close(kept, value)
+
+
+def test_several_criteria_each_keep_their_own_policy_of_one_training_and_resume_with_it(tmp_path):
+    def run(directory, iterations, resume_from=None):
+        torch.manual_seed(0)
+        env, policy, model_loss, sen = _parts()
+        other = copy.deepcopy(policy)
+        seen = []
+
+        def first(p):
+            seen.append([x.detach().clone() for x in p.parameters()])
+            return [3.0, 1.0, 2.0, 5.0][len(seen) - 1]
+
+        metrics = train(env=env, policy=policy, model_loss=model_loss, sen_loss=sen, progress=False,
+                        schedule=TrainSchedule(iterations=iterations, warmup=0, select_every=2, checkpoint_every=2),
+                        select={"spread": first, "proxy": lambda p: [2.0, 3.0, 1.0, 4.0][len(seen) - 1]},
+                        selected={"proxy": other}, checkpointer=Checkpointer(directory, body="cheetah"))
+        return policy, other, seen, metrics
+
+    policy, other, seen, metrics = run(tmp_path / "a", 8)
+    assert metrics["InterSAD/selected_iteration"] == 4 and metrics["InterSAD/selected_iteration_proxy"] == 6
+    for kept, chosen in zip(policy.parameters(), seen[1]):
+        torch.testing.assert_close(kept, chosen)
+    for kept, chosen in zip(other.parameters(), seen[2]):
+        torch.testing.assert_close(kept, chosen)
+    # a finished run's resume loads both choices from its checkpoint
+    again, again_other, _, _ = run(tmp_path / "a", 8)
+    for a, b in zip(list(again.parameters()) + list(again_other.parameters()),
+                    list(policy.parameters()) + list(other.parameters())):
+        torch.testing.assert_close(a, b)
+    env, policy, model_loss, sen = _parts()
+    with pytest.raises(ValueError, match="selected names"):
+        train(env=env, policy=policy, model_loss=model_loss, sen_loss=sen, progress=False,
+              schedule=TrainSchedule(iterations=2, warmup=0, select_every=1), select={"a": len, "b": len})
 
 
 def _contaminated_run(directory, iterations, relabel=None, snapshot_every=0):

@@ -42,7 +42,7 @@ train:
 
 search:              # InterSAD-T's probe: an evolution strategy over open-loop probes (intersad/probe_search.py)
   initial: 24          # uniform random sequences scored first (their best is RS-selected)
-  generations: 20
+  generations: 40       # 20 -> 40 on cheetah with proxy.parts: thick .942 -> .964, single-part defects .890 -> .917 (docs/results.md)
   population: 12       # children per generation
   elites: 4            # best sequences so far that are mutated
   mutation_std: 0.2
@@ -57,6 +57,10 @@ proxy:               # the search's label-free objective (intersad/sensitivity.p
   density: [0.8, 1.25] # every geom density
   gear: [0.85, 1.15]   # every actuator gear
   damping: [0.5, 2.0]  # every damped joint
+  parts: 0.5          # weight of every single part's predicted visibility in the score, beside the kinds' mean
+                       # (intersad.sensitivity.PartSensitivity: one actuator, joint or geom changed at a time; 0: off)
+  part_systems: 32     # its paired nominal systems, and systems per part
+  part_tail: 1.0       # its score: the mean over this share of the parts, the worst revealed (1: every part)
   detectors: [iforest]  # InterSAD-T's detector: the one of these that reads its probe best on the proxy
   seed_offset: 100000  # proxy seed = seed_offset + training seed (apart from training and test fleets)
   validation: 2        # fresh proxies the finalists are re-scored on (proxy seed + 1000000 v, v = 1, 2...)
@@ -103,6 +107,8 @@ baselines:
   random: true         # RS-<detector> for each of baselines.detectors (shared and per-system random probing), RS-selected
   detectors: [iforest, lof, ocsvm]  # the random-probing baselines' detectors
   paper_loop: true     # InterSAD-T (paper loop): the paper's SEN training, and its ablations
+  proxy_selected: true  # InterSAD-T (paper loop, proxy-selected): the same training's snapshot (train.select_every)
+                       # that scores best on the search's sensitivity proxy, a row of its own
   ablations: []        # [sen, erm]: the paper loop w/o SEN and w/o ERM too (RQ3; recipes/figures.py figure=rq3)
   ddpg: true
   ddpg_detector: iforest

@@ -28,4 +28,5 @@ proxy:
   per_group: 10
   draws: 1
   validation: 1
+  part_systems: 4
 workers: 1             # in this process: worker start-up (importing torch) would outlast the search
