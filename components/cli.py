@@ -1,6 +1,6 @@
 """The ``intersad`` command (``pip install -e .`` puts it on the PATH).
 
-    intersad screen CHECKPOINT FLEET [--out DIR] [--top 10] [--detector NAME] [--seed 0]
+    intersad screen CHECKPOINT FLEET [--out DIR] [--top 10] [--detector NAME] [--seed 0] [--diagnose]
 
 Probes every system of FLEET once with the checkpoint's probe, scores them with its detector
 (fitted on FLEET), and writes ``DIR/scores.csv`` (system, score, rank, flagged, unstable[, label];
@@ -21,6 +21,10 @@ prints the top ranks, how many were flagged, and ROC-AUC / AP when FLEET has lab
 
   A label is 0 or 1 (true / false); systems left unlabelled are ranked but not in the metrics.
 
+With ``--diagnose`` the flagged systems are diagnosed (``intersad.diagnosis``): ``DIR/diagnosis.csv``
+(system, rank, cause, change, confidence, alternatives; the flagged group's row first) and
+``DIR/diagnosis.png`` (the group's most likely causes and their estimated changes).
+
 The probe runs under the checkpoint run's settings (horizon, observation noise, reset, mass,
 control step). A bad argument prints one line (``error: ...``) and exits with status 2.
 """
@@ -37,6 +41,7 @@ from omegaconf import OmegaConf
 from components import registry
 from intersad.checkpoint import load_checkpoint
 from intersad.config import ArgumentParser, ConfigError, fleet_too_big, one_line_errors
+from intersad.diagnosis import CONFIDENT
 from intersad.evaluation import Method
 from intersad.fleet import FleetEnv, compile_system
 from intersad.screening import screen
@@ -225,7 +230,13 @@ def _screen(args) -> dict:
     except (ValueError, KeyError, FileNotFoundError, ImportError) as e:  # DefectError included
         raise ConfigError(f"{args.fleet}: {e}") from e
     out = default_out(args.checkpoint, args.fleet) if args.out is None else Path(args.out)
-    found = screen(fleet, method, out, names=names, labels=labels, seed=args.seed, top_k=args.top)
+    diagnosis = None
+    if args.diagnose:  # the response curves of every candidate cause on the fleet's nominal body, under the probe
+        from intersad.diagnosis import Diagnosis
+
+        diagnosis = Diagnosis(fleet.body, method.policy(0), feature=method.feature, encoder=method.encoder,
+                              **{k: env[k] for k in PROBE_SETTINGS if k in env})
+    found = screen(fleet, method, out, names=names, labels=labels, seed=args.seed, top_k=args.top, diagnosis=diagnosis)
     print(f"{len(names)} systems screened with {args.checkpoint} (iteration {state['iteration']}); "
           f"wrote {out / 'scores.csv'} and {out / 'ranking.png'}")
     flagged = dict(zip(found["systems"], found["flagged"]))
@@ -241,7 +252,22 @@ def _screen(args) -> dict:
         print(f"unstable while probed (ranked first): {int(found['unstable'].sum())} systems")
     if found["metrics"]:
         print(" ".join(f"{k}={v:.3f}" for k, v in found["metrics"].items()))
+    if args.diagnose:
+        _print_diagnosis(found.get("diagnosis"), out)
     return found
+
+
+def _print_diagnosis(diagnosis, out: Path) -> None:
+    if diagnosis is None:
+        print("diagnosis: no system flagged, nothing to diagnose")
+        return
+    group, each = diagnosis["group"], diagnosis["systems"]
+    print(f"diagnosis of the {len(each)} flagged (wrote {out / 'diagnosis.csv'} and {out / 'diagnosis.png'}): "
+          f"{group} (confidence {group.confidence:.3f}); runner-up causes: "
+          + "; ".join(str(c) for c in group.causes[1:3]))
+    single = sum(f.single_cause for f in each.values())
+    print(f"  {single} of them with a single cause of their own, {len(each) - single} with none "
+          f"(confidence < {CONFIDENT})")
 
 
 def _compare(args) -> dict:
@@ -273,6 +299,9 @@ def main(argv=None) -> None:
     s.add_argument("--detector", default=None, help="a detector's short name or {name: iforest, n_estimators: 300} "
                    "or {_target_: ...} (default: the checkpoint's)")
     s.add_argument("--seed", type=int, default=0, help="seeds the initial states, noise and detector")
+    s.add_argument("--diagnose", action="store_true", help="say what is wrong with the flagged systems, as a "
+                   "group and one by one (which parameter of the nominal body, changed how much): diagnosis.csv "
+                   "and diagnosis.png beside scores.csv")
     c = commands.add_parser("compare", help="runs' results side by side: a markdown table and compare.png")
     c.add_argument("runs", nargs="+", metavar="RUN_DIR", help="run directories or their results.json, or a "
                    "sweep's directory (-m: its jobs DIR/0, DIR/1 ...)")

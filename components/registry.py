@@ -154,6 +154,10 @@ def restore(state: dict, names=("policy", "model_loss.encoder")) -> dict[str, to
     out = {}
     for path in names:
         spec = state["builds"].get(path)
+        if spec is None:  # a part inside its module: InterSAD-R's policy inside its exploration noise (policy.module.0)
+            inside = [s for p, s in state["builds"].items()
+                      if p.startswith(f"{path}.") and s["part"] == path.rsplit(".", 1)[-1]]
+            spec = inside[0] if len(inside) == 1 else None  # its "weights" prefix is already within state_dicts[path]
         if spec is None:
             continue
         try:

@@ -93,6 +93,7 @@ _LAZY = {
     "SensitivityProxy": "intersad.sensitivity",
     "PartSensitivity": "intersad.sensitivity",
     "SignalToNoise": "intersad.sensitivity",
+    "Diagnosis": "intersad.diagnosis",
     "search_probe": "intersad.probe_search",
     "SearchSchedule": "intersad.probe_search",
     "screen": "intersad.screening",

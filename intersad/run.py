@@ -72,7 +72,7 @@ RESUME_FREE = ("seed", "train.seeds", "train.population", "run_dir", "progress",
                "test.num_systems", "test.anomaly_ratio", "test.repeats", "test.seed", "test.defects", "test.detector",
                "baselines.random", "baselines.paper_loop", "baselines.ddpg", "baselines.ablations", "baselines.rra",
                "baselines.rra_rounds", "baselines.search", "test.obs_noise", "test.embedding", "baselines.detectors",
-               "baselines.ddpg_detector",
+               "baselines.ddpg_detector", "diagnosis",
                # the search's final pick is recomputed from its checkpointed candidates on every run
                "search.finalists", "proxy.validation",
                "workers", "ray",  # where the search's candidates are scored, not what they score

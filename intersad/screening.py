@@ -73,7 +73,7 @@ def fit_and_flag(td, method: Method, seed: int) -> tuple[np.ndarray, np.ndarray,
 
 
 def screen(fleet, method: Method, out_dir: str | Path, *, names: Sequence[str] | None = None,
-           labels: Sequence[bool | None] | None = None, seed: int = 0, top_k: int = 10) -> dict:
+           labels: Sequence[bool | None] | None = None, seed: int = 0, top_k: int = 10, diagnosis=None) -> dict:
     """Probe and rank every system of ``fleet`` (all of them in one probing batch) with ``method``.
 
     Writes ``out_dir/scores.csv`` (system, score, rank, flagged, unstable, sorted by rank, with a
@@ -84,6 +84,11 @@ def screen(fleet, method: Method, out_dir: str | Path, *, names: Sequence[str] |
     threshold on the scores (None if it has none), ``top`` ``(name, score, rank)`` rows;
     ``metrics`` (ROC-AUC, AP, precision@n) are over the ``labelled`` systems (those with a label),
     None without labels or with one class only.
+
+    With ``diagnosis`` (an ``intersad.diagnosis.Diagnosis`` of the method's probe on the fleet's nominal
+    body) the flagged systems are diagnosed, as a group and one by one: ``out_dir/diagnosis.csv``
+    (``write_diagnosis``) and ``diagnosis.png``, and the return value's ``"diagnosis"``: ``{"group":
+    Finding, "systems": {name: Finding}}`` (None when nothing is flagged).
     """
     n = fleet.num_systems
     if n < 2:
@@ -123,8 +128,72 @@ def screen(fleet, method: Method, out_dir: str | Path, *, names: Sequence[str] |
                   flagged[by_rank], threshold, unstable[by_rank], None if labels is None else labels[by_rank],
                   metrics, known[by_rank])
     top = [(names[i], float(scores_by_system[i]), int(rank[i])) for i in by_rank[:top_k]]
-    return {"systems": names, "scores": scores_by_system, "ranks": rank, "flagged": flagged, "threshold": threshold,
-            "unstable": unstable, "top": top, "metrics": metrics, "labelled": int(known.sum())}
+    found = {"systems": names, "scores": scores_by_system, "ranks": rank, "flagged": flagged, "threshold": threshold,
+             "unstable": unstable, "top": top, "metrics": metrics, "labelled": int(known.sum())}
+    if diagnosis is not None:
+        slots = np.flatnonzero(flags)  # the flagged systems' probing slots, in rank order below
+        slots = slots[np.argsort(rank[order[slots]], kind="stable")]
+        x = features(td, kind=method.feature, encoder=method.encoder)[slots]
+        found["diagnosis"] = write_diagnosis(out, diagnosis, x, [names[i] for i in order[slots]], rank[order[slots]])
+    return found
+
+
+def write_diagnosis(out: Path, diagnosis, x: np.ndarray, names: list[str], rank: np.ndarray) -> dict | None:
+    """Diagnose the systems whose responses are the rows of ``x`` (flagged, in rank order), one by one and
+    as a group (``Diagnosis.flagged``: of those with a single cause of their own); write
+    ``out/diagnosis.csv``: the group's row first (system ``flagged group (k of n: ...)``), then one
+    row per system (its rank, its cause or "no single cause", the change, the confidence that one
+    cause explains it, and the runner-up causes with their probabilities), and ``out/diagnosis.png``
+    (the group's most likely causes and their estimated changes). None, and no file, if ``x`` is empty."""
+    if len(x) == 0:
+        return None
+    group, each, members = diagnosis.flagged(x, top=GROUP_CAUSES)
+    with open(out / "diagnosis.csv", "w", newline="") as f:
+        w = csv.writer(f)
+        w.writerow(["system", "rank", "cause", "change", "confidence", "alternatives"])
+        which = "all" if members.all() else "those with a single cause"
+        head = f"flagged group ({int(members.sum())} of {len(x)}: {which})"
+        for name, r, finding in [(head, "", group)] + list(zip(names, rank.tolist(), each)):
+            top = finding.causes[0]
+            cause, change = (top.where, top.size) if finding.single_cause else ("no single cause", "")
+            others = finding.causes[1:] if finding.single_cause else finding.causes
+            w.writerow([csv_cell(name), r, csv_cell(cause), csv_cell(change), f"{finding.confidence:.3f}",
+                        csv_cell("; ".join(f"{c} (p={c.probability:.2f})" for c in others[:3]))])
+    _plot_diagnosis(out / "diagnosis.png", group, int(members.sum()))
+    return {"group": group, "systems": dict(zip(names, each)), "group_of": [n for n, m in zip(names, members) if m]}
+
+
+GROUP_CAUSES = 8  # causes drawn on diagnosis.png
+
+
+def _plot_diagnosis(path: Path, group, count: int) -> None:
+    """The flagged group's most likely causes, each a bar of its estimated change (best fit to the group's
+    mean response), its probability beside it."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    causes = group.causes[::-1]  # the most likely at the top
+    fig, ax = plt.subplots(figsize=(8, 0.45 * len(causes) + 1.4))
+    values = [c.change if c.added else 100 * c.change for c in causes]
+    colors = ["tab:red" if i == len(causes) - 1 and group.single_cause else "tab:gray" for i in range(len(causes))]
+    y = np.arange(len(causes))
+    ax.barh(y, values, color=colors)
+    ax.set_yticks(y, [c.where for c in causes], fontsize=8)
+    for i, (c, v) in enumerate(zip(causes, values)):
+        ax.annotate(f"{c.size}  p={c.probability:.2f}", xy=(v, i), xytext=(4 if v >= 0 else -4, 0),
+                    textcoords="offset points", ha="left" if v >= 0 else "right", va="center", fontsize=8)
+    ax.axvline(0, color="k", linewidth=0.8)
+    lim = max(abs(v) for v in values) * 1.6 or 1.0
+    ax.set_xlim(-lim, lim)
+    ax.set_xlabel("estimated change (% of the nominal value; N m/rad where added)")
+    verdict = str(group.causes[0]) if group.single_cause else "no single cause"
+    ax.set_title(f"{count} flagged systems with a single cause: {verdict} (confidence {group.confidence:.3f})",
+                 fontsize=10)
+    fig.tight_layout()
+    fig.savefig(path, dpi=110)
+    plt.close(fig)
 
 
 def _shorten(name: str, width: int = 28) -> str:

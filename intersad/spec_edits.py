@@ -132,6 +132,12 @@ class SpecEdit:
                                   f"set a value, or scale its density")
             set_(element, old * self.scale if self.scale is not None else old + self.add)
 
+    def read(self, spec: mujoco.MjSpec) -> list[float | None]:
+        """The field's value on each named element of ``spec`` (None where it has none of its own: a
+        geom whose mass follows its density)."""
+        get = _FIELDS[self.kind, self.field][0]
+        return [get(element) for _, element in self._elements(spec)]
+
     def perturb(self, spec: mujoco.MjSpec, rng: np.random.Generator, tolerance: float) -> None:
         """Multiply each element's parameter by 1 + U(-tolerance, tolerance) (manufacturing spread)."""
         get, set_, _ = _FIELDS[self.kind, self.field]

@@ -88,6 +88,7 @@ RULES = {
     "train.population": boolean, "model.normalize_obs": boolean,
     "baselines.random": boolean, "baselines.paper_loop": boolean, "baselines.ddpg": boolean,
     "baselines.proxy_selected": boolean,
+    "diagnosis.enabled": boolean, "diagnosis.num_systems": integer(min=1), "diagnosis.null_systems": integer(min=20),
     "baselines.ddpg_iterations": integer(min=1),
     "baselines.ddpg_updates": integer(min=0), "baselines.ddpg_checkpoint_every": integer(min=1),
     # deferred: the parts (components/registry.py), the body, and names from modules that import torch
@@ -171,6 +172,7 @@ def main(cfg: DictConfig) -> None:
     from components import registry
     from components.registry import build
     from intersad.ddpg import train_ddpg
+    from intersad.diagnosis import Diagnosis, measure, summary, table, true_cause
     from intersad.evaluation import Method, evaluate, random_probing, response_spread, tables
     from intersad.keys import OBS
     from intersad.losses import ReconstructionLoss, SENLoss
@@ -285,6 +287,26 @@ def main(cfg: DictConfig) -> None:
             for seed, kw in members.items():
                 run.train(variant, seed=seed, **kw)
 
+    def diagnose(probes, defects, noises):  # intersad/diagnosis.py's measure, a table printed
+        nominal, rows = registry.body(cfg.env.body), []
+        settings = {k: cfg.env[k] for k in ("control_timestep", "reset", "mass", "horizon", "backend")}
+        for m, noise in ((m, n) for m in probes for n in noises):
+            diagnosis = Diagnosis(nominal, m.probe, feature=m.feature, obs_noise=noise, seed=m.seed,
+                                  num_systems=cfg.diagnosis.num_systems, null_systems=cfg.diagnosis.null_systems,
+                                  **settings)
+            for value in defects:
+                defect = registry.defect(value, cfg.body.name)
+                single = len(defect.edits) == 1 and (len(defect.edits[0].names) == 1
+                                                       or defect.name in registry.DEFECT_SETS["single_part"])
+                try:
+                    truth = true_cause(nominal, defect)
+                except ValueError:  # an edit of no diagnosis kind: diagnosed, not measured
+                    truth = None
+                row = measure(diagnosis, m, test_fleet(cfg.test.seed, value, noise), truth, single, seed=cfg.test.seed)
+                rows.append({"defect": defect.name, "seed": m.seed, **({"obs_noise": noise} if len(noises) > 1 else {}),
+                             **row})
+        return {"rows": rows, "summary": summary(rows)}
+
     # Evaluation: every method on the same test fleets, initial states and noise draws.
     sections = []
     for defect, noise in ((d, n) for d in test_defects for n in test_noises):
@@ -295,9 +317,17 @@ def main(cfg: DictConfig) -> None:
         sections.append((tags, results))
     payload = (tables(sections[0][1], methods) if not sections[0][0] else
                {"runs": [{**tags, **tables(results, methods)} for tags, results in sections]})
+
+    # Diagnosis: what is wrong with the systems each seed's InterSAD-T flags, on each defect's first
+    # test fleet; the true defect and the labels are read to measure it, never by it.
+    if cfg.diagnosis.enabled:
+        payload["diagnosis"] = diagnose([m for m in methods if m.name == "InterSAD-T"], test_defects, test_noises)
     run.report(sections, payload,
                title=f"InterSAD-T on {cfg.body.name}: ROC-AUC / AP over {cfg.test.repeats} test fleets",
                embed=["InterSAD-T"] + (["RS-iForest"] if cfg.baselines.random else []))
+    if cfg.diagnosis.enabled:
+        print(f"\nDiagnosis of the systems InterSAD-T flags (first test fleet of each defect):\n"
+              f"{table(payload['diagnosis']['rows'])}")
 
 
 if __name__ == "__main__":

@@ -59,3 +59,20 @@ def test_the_search_benchmark_prints_its_json_last():
     bad = subprocess.run([sys.executable, "benchmarks/search_step.py", "--sequences", "2"], cwd=ROOT,
                          capture_output=True, text=True)
     assert bad.returncode == 2 and "--sequences 2" in bad.stderr
+
+
+def test_the_diagnosis_benchmark_prints_its_json_last():
+    """benchmarks/diagnosis.py at a tiny size: a row per shipped defect of the body, the summary's shares."""
+    out = subprocess.run([sys.executable, "benchmarks/diagnosis.py", "--body", "hopper", "--systems", "40", "--small"],
+                         cwd=ROOT, capture_output=True, text=True, check=True)
+    result = json.loads(out.stdout.strip().splitlines()[-1])
+    assert [r["defect"] for r in result["rows"]][:2] == ["thick_hopper", "weak_hip_knee_hopper"]
+    assert len(result["rows"]) == 8 and {r["set"] for r in result["rows"]} == {"thick", "unseen", "single_part"}
+    summary = result["summary"]
+    for key in ("group_top1", "group_top3", "change_within_30", "systems_top3"):
+        assert 0 <= summary[key] <= 1, key
+    assert summary["group_top1"] <= summary["group_top3"] and summary["defects"] == 8
+    assert summary["build_seconds_max"] > 0 and summary["screen_and_diagnose_seconds_max"] > 0
+    bad = subprocess.run([sys.executable, "benchmarks/diagnosis.py", "--body", "hopper", "--systems", "10"],
+                         cwd=ROOT, capture_output=True, text=True)
+    assert bad.returncode == 2 and "--systems=10: needs >= 20" in bad.stderr

@@ -102,6 +102,22 @@ def test_a_searched_probe_and_a_trained_loop_rebuild_from_their_checkpoint(tmp_p
             assert torch.equal(a, b), k
 
 
+def test_a_policy_trained_with_exploration_noise_rebuilds_without_it(tmp_path):
+    # InterSAD-R trains TensorDictSequential(policy, AdditiveGaussianModule) (train.explore_std > 0): its
+    # checkpoint's "policy" is the sequence, and the probe to screen with is the policy inside it.
+    from tensordict.nn import TensorDictSequential
+    from torchrl.data import Bounded
+    from torchrl.modules import AdditiveGaussianModule
+
+    policy = registry.build("policy", {"name": "mlp", "hidden": [16]}, obs_dim=4, action_dim=3)
+    noisy = TensorDictSequential(policy, AdditiveGaussianModule(Bounded(-1.0, 1.0, shape=(3,)), std=0.5))
+    _saved(tmp_path, {"policy": noisy})
+    restored = registry.restore(load_checkpoint(tmp_path / "checkpoint.pt"))["policy"]
+    assert type(restored) is type(policy)
+    for (k, a), (_, b) in zip(policy.state_dict().items(), restored.state_dict().items()):
+        assert torch.equal(a, b), k
+
+
 def test_nothing_in_the_package_loads_a_file_with_weights_only_false():
     root = Path(__file__).resolve().parents[1]
     for folder in ("intersad", "components", "recipes"):

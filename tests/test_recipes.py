@@ -257,8 +257,15 @@ def test_test_defects_give_one_table_each(tmp_path):
     run_recipe("intersad_t.py", "preset=smoke", f"run_dir={tmp_path}", "baselines.ddpg=false",
                "baselines.paper_loop=false",
                "test.repeats=1", "test.defects=[thick_cheetah,weak_back_actuators_cheetah]")
-    runs = json.loads((tmp_path / "results.json").read_text())["runs"]
+    results = json.loads((tmp_path / "results.json").read_text())
+    runs = results["runs"]
     assert [r["defect"] for r in runs] == ["thick_cheetah", "weak_back_actuators_cheetah"]
+    # each defect's flagged systems diagnosed, and the diagnosis measured against the true defect
+    rows = results["diagnosis"]["rows"]
+    assert [(r["defect"], r["seed"]) for r in rows] == [("thick_cheetah", 0), ("weak_back_actuators_cheetah", 0)]
+    assert rows[0]["truth"] == "radius +0.087 (8)" and rows[1]["truth"] == "gear -0.13 (3)"
+    assert all(isinstance(r["top1"], bool) and 0 <= r["systems"] <= 1 for r in rows)
+    assert results["diagnosis"]["summary"]["defects"] == 2
     assert runs[0]["methods"]["RS-iForest"] != runs[1]["methods"]["RS-iForest"]  # other defects, other tables
     for r in runs:
         check_summary(r["methods"], {"InterSAD-T", "RS-selected", "RS-iForest", "RS-LOF", "RS-OCSVM"})

@@ -85,8 +85,13 @@ def test_a_user_body_and_defect_train_and_screen_from_files_only(tmp_path):
     fleet = tmp_path / "fleet.yaml"
     fleet.write_text(f"body: arm.xml\nsystems:\n  - {{name: ok, repeat: 54, label: 0}}\n"
                      f"  - {{name: heavy, repeat: 6, label: 1, defect: {HEAVY_FOREARM}}}\n")
-    screened = run(INTERSAD, "screen", checkpoint, fleet, "--out", tmp_path / "screen", "--top", "6")
+    screened = run(INTERSAD, "screen", checkpoint, fleet, "--out", tmp_path / "screen", "--top", "6", "--diagnose")
     assert screened.returncode == 0, screened.stderr[-3000:]
+    with open(tmp_path / "screen" / "diagnosis.csv") as f:  # what is wrong with them: the forearm's mass
+        group = next(csv.DictReader(f))
+    assert group["system"].startswith("flagged group") and group["cause"] in {"density of lower_geom",
+                                                                               "radius of lower_geom"}, group
+    assert "diagnosis of the" in screened.stdout and (tmp_path / "screen" / "diagnosis.png").is_file()
     rows = scores_csv(tmp_path / "screen" / "scores.csv")
     assert list(rows[0]) == ["system", "score", "rank", "flagged", "unstable", "label"] and len(rows) == 60
     assert {r["system"] for r in rows[:6]} == {f"heavy_{i}" for i in range(6)}  # the top ranks hold the defective

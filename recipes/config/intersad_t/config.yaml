@@ -103,6 +103,11 @@ test:
                        # the paper's) | trajectory ((s_t, a_t) pairs); no embedding: InterSAD-T's probe has no encoder
   embedding: false     # true: the paper loop's rows also scored on their encoder's embedding ("supplementary")
 
+diagnosis:             # what is wrong with the systems InterSAD-T flags (intersad/diagnosis.py): which part, which
+  enabled: true        # kind, how much, label-free; a table per test defect on its first test fleet, measured
+  num_systems: 8       # against the true defect (results.json "diagnosis"); systems per point of a cause's curve
+  null_systems: 2000   # normal systems whose far tail calibrates the confidence
+
 baselines:
   random: true         # RS-<detector> for each of baselines.detectors (shared and per-system random probing), RS-selected
   detectors: [iforest, lof, ocsvm]  # the random-probing baselines' detectors

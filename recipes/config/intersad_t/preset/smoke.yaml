@@ -29,4 +29,7 @@ proxy:
   draws: 1
   validation: 1
   part_systems: 4
+diagnosis:
+  num_systems: 1
+  null_systems: 200
 workers: 1             # in this process: worker start-up (importing torch) would outlast the search
