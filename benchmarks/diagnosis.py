@@ -5,9 +5,11 @@
 
 For each probe (a recipe run's ``checkpoints/intersad_t/seed<S>/checkpoint.pt``, every seed; without
 ``--root``, one uniform random sequence under the body preset's settings) it builds the ``Diagnosis``
-of the probe once, then for each shipped defect of the body (its thick defect, its unseen and its
-single-part defects) probes a test fleet (``--systems``, 10% defective, seeded ``--fleet-seed``),
-screens it with the probe's detector (``intersad.screening.fit_and_flag``) and diagnoses
+of the probe once (``--diagnosis-probe random``: of a uniform random probe of its own, seeded by
+the training seed, the fleet probed again with it), then for each shipped defect of the body (its
+thick defect, its unseen and its single-part defects) probes a test fleet (``--systems``, 10%
+defective, seeded ``--fleet-seed``), screens it with the probe's detector
+(``intersad.screening.fit_and_flag``) and diagnoses
 
 - the truly defective systems as one group: the right kind top-1 and top-3 (for single-part
   defects: the right kind *and* element), and the top cause's change within 30% of the true one;
@@ -35,7 +37,7 @@ sys.path.insert(0, str(REPO))
 
 import intersad  # noqa: E402
 from components import registry  # noqa: E402
-from intersad.diagnosis import Diagnosis, measure, summary, table, true_cause  # noqa: E402
+from intersad.diagnosis import Diagnosis, measure, random_probe, summary, table, true_cause  # noqa: E402
 from intersad.evaluation import Method  # noqa: E402
 from intersad.probes import OpenLoopSequence  # noqa: E402
 
@@ -71,14 +73,17 @@ def probes(body: str, root: str | None) -> list[tuple[str, Method, dict]]:
 
 
 def measure_body(body: str, label: str, method: Method, env: dict, num_systems: int, fleet_seed: int,
-                 small: bool = False) -> list[dict]:
-    """``intersad.diagnosis.measure`` on every shipped defect of ``body``, with one probe's diagnosis."""
+                 small: bool = False, own_probe: bool = False, seed: int = 0) -> list[dict]:
+    """``intersad.diagnosis.measure`` on every shipped defect of ``body``: systems flagged by
+    ``method``, diagnosed under a random probe of the diagnosis's own (``own_probe``, drawn from
+    ``seed``) or under ``method``'s."""
     settings = {k: env[k] for k in SETTINGS if k in env}
     if small:
         settings.update(num_systems=1, num_normal=16, null_systems=100)
+    nominal = registry.body(body)
     start = time.perf_counter()
-    diagnosis = Diagnosis(registry.body(body), method.policy(0), feature=method.feature, encoder=method.encoder,
-                          **settings)
+    diagnosing = random_probe(env["horizon"], nominal.action_dim, seed) if own_probe else method.policy(0)
+    diagnosis = Diagnosis(nominal, diagnosing, feature=method.feature, encoder=method.encoder, seed=seed, **settings)
     built = time.perf_counter() - start
     rows = []
     for which, defect in shipped(body):
@@ -97,13 +102,19 @@ def main(argv=None) -> dict:
     parser.add_argument("--systems", type=int, default=1000, help="systems per test fleet (10%% defective)")
     parser.add_argument("--fleet-seed", type=int, default=1000, help="the test fleets' seed (the recipe's test.seed)")
     parser.add_argument("--small", action="store_true", help="tiny curves and calibration, for a check that it runs")
+    parser.add_argument("--diagnosis-probe", choices=("detection", "random"), default="detection",
+                        help="diagnose under the probe that flagged the systems (what intersad screen --diagnose "
+                        "and the recipe do; the default) or under a uniform random probe of its own, seeded by "
+                        "the training seed")
     args = parser.parse_args(argv)
     if args.systems < 20:
         parser.error(f"--systems={args.systems}: needs >= 20 (10% of them defective)")
     torch.set_num_threads(1)
     rows = []
     for label, method, env in probes(args.body, args.root):
-        found = measure_body(args.body, label, method, env, args.systems, args.fleet_seed, args.small)
+        seed = int(label[4:]) if label.startswith("seed") else 0
+        found = measure_body(args.body, label, method, env, args.systems, args.fleet_seed, args.small,
+                             own_probe=args.diagnosis_probe == "random", seed=seed)
         print(f"\n{args.body}, probe {label}: its diagnosis built in {found[0]['built']:.1f} s; a fleet of "
               f"{args.systems} screened and its flagged diagnosed in <= {max(r['seconds'] for r in found):.1f} s\n")
         print(table(found), flush=True)
@@ -111,7 +122,8 @@ def main(argv=None) -> dict:
     out = {**summary(rows), "build_seconds_max": max(r["built"] for r in rows),
            "screen_and_diagnose_seconds_max": max(r["seconds"] for r in rows)}
     print("\n" + " ".join(f"{k}={v:.3f}" if isinstance(v, float) else f"{k}={v}" for k, v in out.items()))
-    print(json.dumps(dict(body=args.body, root=args.root, summary=out, rows=rows)))
+    print(json.dumps(dict(body=args.body, root=args.root, diagnosis_probe=args.diagnosis_probe, summary=out,
+                          rows=rows)))
     return out
 
 

@@ -43,6 +43,8 @@ FIELDS = {"gear": ("actuator", "gear"), "damping": ("joint", "damping"), "stiffn
 # (the shipped defects reach x0.55 to x10); between two, a response is interpolated linearly.
 SCALES = (0.33, 0.5, 0.7, 0.85, 1.0, 1.2, 1.5, 2.0, 3.0, 5.0, 10.0)
 ADDED_STIFFNESS = (0.0, 0.5, 1.0, 2.0, 3.0, 5.0, 7.5, 10.0, 15.0, 25.0, 40.0)  # N m/rad, to a joint of stiffness 0
+REFINED = 5  # a group's likeliest causes simulated again around their fitted sizes
+REFINE_STEP = 0.04  # ... at x / and x (1 + this), or +- this N m/rad where added
 TAIL = 0.1  # the share of normal systems farthest out that the confidence compares with (a detector's flagged)
 CONFIDENT = 0.99  # below: "no single cause" (a pure-noise response explains as well 1% of the time)
 
@@ -151,7 +153,7 @@ class Diagnosis:
         self.causes = candidate_causes(body, kinds)
         if not self.causes:
             raise ValueError(f"Diagnosis: body {body.name!r} has no element of kinds {list(kinds)}")
-        self.feature, self.encoder = feature, encoder
+        self.policy, self.feature, self.encoder = policy, feature, encoder  # (the probe: _probe_quietly)
         n = num_systems
         # One fleet of curves: the nominal body, then every cause at every size but the nominal one.
         self._sizes = {name: np.array([s for s in (ADDED_STIFFNESS if added else SCALES)])
@@ -161,15 +163,8 @@ class Diagnosis:
             for size in self._sizes[name]:
                 if size != (0.0 if added else 1.0):
                     systems += [Defect(_edit(kind, elements, float(size), added), name=name)] * n
-        # The far ends of some curves go unstable (MuJoCo says so through absl): those points are left out.
-        absl, level = logging.getLogger("absl"), logging.getLogger("absl").level
-        try:
-            absl.setLevel(logging.ERROR)
-            with warnings.catch_warnings():
-                warnings.simplefilter("ignore", UserWarning)
-                td = probe(FleetEnv(body, systems, obs_noise=0.0, paired=n, seed=seed, **fleet_kwargs), policy)
-        finally:
-            absl.setLevel(level)
+        self._body, self._fleet_kwargs, self._seed, self._num_systems = body, fleet_kwargs, seed, n
+        td = self._probe_quietly(FleetEnv(body, systems, obs_noise=0.0, paired=n, seed=seed, **fleet_kwargs))
         x = features(td, kind=feature, encoder=encoder).reshape(len(systems) // n, n, -1).mean(axis=1)
         lost = unstable_systems(td).reshape(-1, n).any(axis=1)  # [points]: a point with an unstable system
         normal = FleetEnv(body, [None] * num_normal, obs_noise=0.0, seed=seed + 1, **fleet_kwargs)
@@ -266,9 +261,73 @@ class Diagnosis:
 
     def group(self, x: np.ndarray, top: int = 3) -> Finding:
         """The ``Finding`` of the rows of ``x`` as one group: their mean response, whose noise is
-        the normal spread over ``len(x)``."""
-        y = self._whitened(x)
-        return self._findings(y.mean(axis=0, keepdims=True), float(len(y)), top)[0]
+        the normal spread over ``len(x)``. Its ``REFINED`` likeliest causes are simulated again
+        around their fitted sizes (``_refined``) and ranked on those residuals."""
+        y = self._whitened(x).mean(axis=0, keepdims=True)
+        weight = float(len(x))
+        residual, position, explained = self._explained(y)
+        names = list(self.causes)
+        best = np.argsort(residual[0], kind="stable")[:REFINED]
+        sizes = {c: self._size(names[c], position[0, c]) for c in range(len(names))}
+        refined = self._refined(y[0], [names[c] for c in best], [sizes[c] for c in best])
+        for c, (r, size) in zip(best, refined):
+            residual[0, c], sizes[c] = r, size
+        log_like = -0.5 * weight * residual[0]
+        prob = np.exp(log_like - log_like.max())
+        prob /= prob.sum()
+        causes = []
+        for c in np.argsort(residual[0], kind="stable")[:top]:
+            kind, elements, added = self.causes[names[c]]
+            causes.append(Cause(kind, elements, sizes[c] if added else sizes[c] - 1.0, float(prob[c]), added))
+        return Finding(tuple(causes), float(self._confidence(explained, int(weight))[0]))
+
+    def _refined(self, y: np.ndarray, names: list[str], sizes: list[float]) -> list[tuple[float, float]]:
+        """``[(residual, size)]`` of ``y`` against each named cause simulated at its fitted size and a
+        step either side (x / / x ``1 + REFINE_STEP``, or +- that step of N m/rad where added): the
+        dictionary's grid is coarse where causes of a like effect differ least."""
+        n = self._num_systems
+        local, systems = [], [None] * n
+        for name, size in zip(names, sizes):
+            kind, elements, added = self.causes[name]
+            around = (np.maximum(size + REFINE_STEP * np.array([-1.0, 0.0, 1.0]), 1e-3) if added
+                      else size * (1 + REFINE_STEP) ** np.array([-1.0, 0.0, 1.0]))
+            local.append(around)
+            systems += [Defect(_edit(kind, elements, float(a), added), name=name) for a in around for _ in range(n)]
+        td = self._probe_quietly(FleetEnv(self._body, systems, obs_noise=0.0, paired=n, seed=self._seed,
+                                          **self._fleet_kwargs))
+        x = features(td, kind=self.feature, encoder=self.encoder).reshape(len(systems) // n, n, -1).mean(axis=1)
+        points = ((x[1:] - x[0]) @ self._whiten).reshape(len(names), 3, -1)  # [causes, 3, F]
+        out = []
+        for around, curve in zip(local, points):
+            start, step = curve[:-1], np.diff(curve, axis=0)  # the two segments between the three sizes
+            t = np.clip(((y - start) * step).sum(-1) / np.maximum((step ** 2).sum(-1), 1e-12), 0.0, 1.0)
+            residual = ((y - start - t[:, None] * step) ** 2).sum(-1)
+            g = int(residual.argmin())
+            log = not self.causes[names[len(out)]][2]
+            a, b = (np.log(around[g]), np.log(around[g + 1])) if log else (around[g], around[g + 1])
+            size = a + t[g] * (b - a)
+            out.append((float(residual[g]), float(np.exp(size) if log else size)))
+        return out
+
+    def _probe_quietly(self, fleet):
+        """``probe(fleet, self.policy)``: bodies changed far enough go unstable, which MuJoCo says through
+        absl and the fleet by a warning; the points they give are left out, the messages too."""
+        absl, level = logging.getLogger("absl"), logging.getLogger("absl").level
+        try:
+            absl.setLevel(logging.ERROR)
+            with warnings.catch_warnings():
+                warnings.simplefilter("ignore", UserWarning)
+                return probe(fleet, self.policy)
+        finally:
+            absl.setLevel(level)
+
+    def responses(self, fleet, seed: int = 0) -> np.ndarray:
+        """``[systems, F]``: every system of ``fleet`` probed once with this diagnosis's probe, in the
+        fleet's order (a fleet flagged with another probe is probed again with this one)."""
+        fleet.set_seed(seed)
+        td = probe(fleet, self.policy)
+        x = features(td, kind=self.feature, encoder=self.encoder)
+        return _by_system(x, td.get(keys.SYSTEM_INDEX)[:, 0].numpy())
 
     def flagged(self, x: np.ndarray, top: int = 3) -> tuple[Finding, list[Finding], np.ndarray]:
         """What a screening reports of its flagged systems ``x``: the group's ``Finding``, each one's,
@@ -347,11 +406,14 @@ def measure(diagnosis: Diagnosis, method, fleet, truth: Truth | None, single_par
     start = time.perf_counter()
     fleet.set_seed(seed)
     td = probe(fleet, method.policy(0))
-    _, flagged, _ = fit_and_flag(td, method, seed)
-    x = features(td, kind=method.feature, encoder=method.encoder)
+    _, flags, _ = fit_and_flag(td, method, seed)
+    order = td.get(keys.SYSTEM_INDEX)[:, 0].numpy()  # probing slot -> system
+    flagged, labels = np.zeros(len(order), dtype=bool), np.zeros(len(order), dtype=bool)
+    flagged[order], labels[order] = flags, td.get(keys.LABEL)[:, 0].numpy()
+    x = diagnosis.responses(fleet, seed) if diagnosis.policy is not method.policy(0) else _by_system(
+        features(td, kind=method.feature, encoder=method.encoder), order)
     found = diagnosis.flagged(x[flagged])[0] if flagged.any() else None
     seconds = time.perf_counter() - start
-    labels = td.get(keys.LABEL)[:, 0].numpy()
     mistaken = diagnosis.systems(x[flagged & ~labels]) if (flagged & ~labels).any() else []
     row = dict(group=str(found) if found else "nothing flagged", confidence=found.confidence if found else None,
                truth=None, top1=None, top3=None, change=None, systems=None, flagged=int(flagged.sum()),
@@ -364,6 +426,23 @@ def measure(diagnosis: Diagnosis, method, fleet, truth: Truth | None, single_par
                    top1=top1[key], top3=top3[key], change=top1["kind"] and top1["change"],
                    systems=float(np.mean([assess(f, truth, top=3)["element"] for f in diagnosis.systems(x[labels])])))
     return row
+
+
+def _by_system(x: np.ndarray, order: np.ndarray) -> np.ndarray:
+    out = np.empty_like(x)
+    out[order] = x
+    return out
+
+
+def random_probe(horizon: int, action_dim: int, seed: int = 0):
+    """A diagnosis probe of its own: a uniform random action sequence in [-1, 1], drawn from ``seed``
+    (``benchmarks/diagnosis.py --diagnosis-probe random``). The screening's own probe diagnoses by
+    default: on the shipped defects the two did about as well (docs/results.md, "Diagnosis")."""
+    import torch
+
+    from intersad.probes import OpenLoopSequence
+
+    return OpenLoopSequence(torch.rand(horizon, action_dim, generator=torch.Generator().manual_seed(seed)) * 2 - 1)
 
 
 def table(rows: list[dict]) -> str:

@@ -43,6 +43,8 @@ COVERED = {
     "intersad screen RUN_DIR/checkpoints/intersad_t/seed0/checkpoint.pt fleet.yaml": (
         "tests/test_screening.py::test_a_user_body_and_defect_train_and_screen_from_files_only",
         "tests/test_bad_inputs.py::test_the_readmes_fleet_yaml_screens_as_printed"),
+    "intersad screen RUN_DIR/checkpoints/intersad_t/seed0/checkpoint.pt fleet.yaml --diagnose": (
+        "tests/test_screening.py::test_a_user_body_and_defect_train_and_screen_from_files_only",),
     "python recipes/score.py RUN_DIR/checkpoints/intersad_t/seed0/checkpoint.pt": (
         "tests/test_recipes.py::test_intersad_t_smoke",),
     "intersad --version": ("tests/test_library.py::test_version_is_the_installed_distribution_s",),
