@@ -59,11 +59,12 @@ class Cause:
     change: float
     probability: float
     added: bool = False
+    every: bool = False  # the kind's elements all at once
 
     @property
     def where(self) -> str:
-        """``"gear of bthigh"``, or ``"every radius"`` for a kind's elements all at once."""
-        return "every " + self.kind if len(self.elements) > 1 else f"{self.kind} of {self.elements[0]}"
+        """``"gear of bthigh"``, ``"gear of bthigh+bshin+bfoot"`` (a limb's), or ``"every radius"``."""
+        return "every " + self.kind if self.every else f"{self.kind} of {'+'.join(self.elements)}"
 
     @property
     def size(self) -> str:
@@ -90,11 +91,17 @@ class Finding:
 
 
 def candidate_causes(body: Body, kinds=KINDS) -> dict[str, tuple[str, tuple[str, ...], bool]]:
-    """``{name: (kind, elements, added)}``: every single element of each kind the body has, then each
-    kind's elements all at once (``"radius/*"``). Elements: named actuators (gear), damped hinge or
-    slide joints (damping, stiffness: added where it is 0), moving geoms (density where their mass
-    is not explicit, friction), capsules and cylinders (radius, length)."""
-    spec = body.spec()
+    """``{name: (kind, elements, added)}``: every single element of each kind the body has; then, for
+    each limb (a body of the kinematic tree and the bodies below it, ``"gear/bthigh+"``) and each
+    body of several geoms (``"density/torso:"``), its elements of a kind at once; then each kind's
+    elements all at once (``"radius/*"``). Elements: named actuators (gear), damped hinge or slide
+    joints (damping, stiffness: added where it is 0), moving geoms (density where their mass is not
+    explicit, friction), capsules and cylinders (radius, length). A limb's elements change alike: a
+    worn leg, a heavier limb."""
+    unknown = set(kinds) - set(KINDS)
+    if unknown:
+        raise ValueError(f"kinds={list(kinds)}: unknown {sorted(unknown)}; known: {list(KINDS)}")
+    spec, model = body.spec(), body.compile()  # the tree: which body each element sits on
     moving = [g for g in spec.geoms if g.name and g.parent != spec.worldbody]
     elongated = (mujoco.mjtGeom.mjGEOM_CAPSULE, mujoco.mjtGeom.mjGEOM_CYLINDER)
     damped = [j for j in spec.joints if j.name and j.type != mujoco.mjtJoint.mjJNT_FREE and j.damping[0] > 0]
@@ -107,12 +114,25 @@ def candidate_causes(body: Body, kinds=KINDS) -> dict[str, tuple[str, tuple[str,
         "length": [(g.name, False) for g in moving if g.type in elongated],
         "friction": [(g.name, False) for g in moving],
     }
-    unknown = set(kinds) - set(KINDS)
-    if unknown:
-        raise ValueError(f"kinds={list(kinds)}: unknown {sorted(unknown)}; known: {list(KINDS)}")
+    # the body (MuJoCo's id) each element sits on: a geom's, a joint's, a joint actuator's joint's
+    joint_body = {model.joint(i).name: int(model.jnt_bodyid[i]) for i in range(model.njnt)}
+    on = {**{model.geom(i).name: int(model.geom_bodyid[i]) for i in range(model.ngeom)}, **joint_body}
+    for i in range(model.nu):
+        if model.actuator_trntype[i] == mujoco.mjtTrn.mjTRN_JOINT:
+            on[model.actuator(i).name] = int(model.jnt_bodyid[model.actuator_trnid[i][0]])
+    below = {b: {b} for b in range(model.nbody)}  # each body and the bodies under it
+    for b in range(model.nbody - 1, 0, -1):
+        below[int(model.body_parentid[b])] |= below[b]
     out = {f"{k}/{name}": (k, (name,), added) for k in kinds for name, added in elements[k]}
-    for k in kinds:  # a kind all at once (the scaled ones: a joint without stiffness cannot be scaled)
+    for k in kinds:  # the scaled ones only: a joint without stiffness cannot be scaled
         scaled = tuple(name for name, added in elements[k] if not added)
+        seen = {scaled}
+        for b in range(1, model.nbody):
+            for tag, bodies in (("+", below[b]), (":", {b})):
+                group = tuple(name for name in scaled if on.get(name) in bodies)
+                if len(group) > 1 and group not in seen:
+                    seen.add(group)
+                    out[f"{k}/{model.body(b).name}{tag}"] = (k, group, False)
         if len(scaled) > 1:
             out[f"{k}/*"] = (k, scaled, False)
     return out
@@ -251,7 +271,8 @@ class Diagnosis:
             for c in order:
                 kind, elements, added = self.causes[names[c]]
                 size = self._size(names[c], position[m, c])
-                causes.append(Cause(kind, elements, size if added else size - 1.0, float(prob[m, c]), added))
+                causes.append(Cause(kind, elements, size if added else size - 1.0, float(prob[m, c]), added,
+                                    names[c].endswith("/*")))
             out.append(Finding(tuple(causes), float(confidence[m])))
         return out
 
@@ -278,7 +299,8 @@ class Diagnosis:
         causes = []
         for c in np.argsort(residual[0], kind="stable")[:top]:
             kind, elements, added = self.causes[names[c]]
-            causes.append(Cause(kind, elements, sizes[c] if added else sizes[c] - 1.0, float(prob[c]), added))
+            causes.append(Cause(kind, elements, sizes[c] if added else sizes[c] - 1.0, float(prob[c]), added,
+                                names[c].endswith("/*")))
         return Finding(tuple(causes), float(self._confidence(explained, int(weight))[0]))
 
     def _refined(self, y: np.ndarray, names: list[str], sizes: list[float]) -> list[tuple[float, float]]:

@@ -142,9 +142,10 @@ def write_diagnosis(out: Path, diagnosis, x: np.ndarray, names: list[str], rank:
     """Diagnose the systems whose responses are the rows of ``x`` (flagged, in rank order), one by one and
     as a group (``Diagnosis.flagged``: of those with a single cause of their own); write
     ``out/diagnosis.csv``: the group's row first (system ``flagged group (k of n: ...)``), then one
-    row per system (its rank, its cause or "no single cause", the change, the confidence that one
-    cause explains it, and the runner-up causes with their probabilities), and ``out/diagnosis.png``
-    (the group's most likely causes and their estimated changes). None, and no file, if ``x`` is empty."""
+    row per system (its rank, its cause or "no single cause", the change: relative, -0.2 for 20% less,
+    or N m/rad where added, the confidence that one cause explains it, and the runner-up causes with
+    their probabilities), and ``out/diagnosis.png`` (the group's most likely causes and their changes).
+    None, and no file, if ``x`` is empty."""
     if len(x) == 0:
         return None
     group, each, members = diagnosis.flagged(x, top=GROUP_CAUSES)
@@ -154,10 +155,11 @@ def write_diagnosis(out: Path, diagnosis, x: np.ndarray, names: list[str], rank:
         which = "all" if members.all() else "those with a single cause"
         head = f"flagged group ({int(members.sum())} of {len(x)}: {which})"
         for name, r, finding in [(head, "", group)] + list(zip(names, rank.tolist(), each)):
-            top = finding.causes[0]
-            cause, change = (top.where, top.size) if finding.single_cause else ("no single cause", "")
+            top = finding.causes[0]  # change: relative (-0.2: 20% less), or N m/rad where added
+            cause, change = ((top.where + (" (added, N m/rad)" if top.added else ""), f"{top.change:.4g}")
+                             if finding.single_cause else ("no single cause", ""))
             others = finding.causes[1:] if finding.single_cause else finding.causes
-            w.writerow([csv_cell(name), r, csv_cell(cause), csv_cell(change), f"{finding.confidence:.3f}",
+            w.writerow([csv_cell(name), r, csv_cell(cause), change, f"{finding.confidence:.3f}",
                         csv_cell("; ".join(f"{c} (p={c.probability:.2f})" for c in others[:3]))])
     _plot_diagnosis(out / "diagnosis.png", group, int(members.sum()))
     return {"group": group, "systems": dict(zip(names, each)), "group_of": [n for n, m in zip(names, members) if m]}

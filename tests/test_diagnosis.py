@@ -68,7 +68,12 @@ def test_candidate_causes_cover_every_kind_and_each_kind_at_once(arm):
     assert {k.split("/")[0] for k in causes} == {"gear", "damping", "stiffness", "density", "radius", "length",
                                                  "friction"}
     assert "stiffness/*" not in causes  # nothing to scale
+    # a limb: the upper arm and what hangs from it is the whole arm, already "every"; nothing else has two
     assert set(candidate_causes(body, kinds=["gear"])) == {"gear/shoulder_motor", "gear/elbow_motor", "gear/*"}
+    cheetah = candidate_causes(registry.body("cheetah"), kinds=["gear", "density"])
+    assert cheetah["gear/bthigh+"] == ("gear", ("bthigh", "bshin", "bfoot"), False)  # the back leg
+    assert cheetah["density/torso:"] == ("density", ("torso", "head"), False)  # the torso body's two geoms
+    assert "gear/torso+" not in cheetah and "gear/bfoot+" not in cheetah  # = every gear; a single one
     with pytest.raises(ValueError, match="unknown \\['mass'\\]"):
         candidate_causes(body, kinds=["gear", "mass"])
 
@@ -90,7 +95,8 @@ def test_assess_counts_kind_element_and_change_of_the_first_right_kind():
     assert assess(found, truth, top=3) == {"kind": True, "element": True, "change": True}  # -0.25: within 30%
     assert not assess(found, Truth("gear", ("a",), -0.1, False), top=3)["change"]  # -0.25 vs -0.1: not
     assert str(found.causes[1]) == "gear of a -25%"
-    assert str(Cause("radius", ("a", "b"), 0.1, 1.0)) == "every radius +10%"
+    assert str(Cause("radius", ("a", "b"), 0.1, 1.0, every=True)) == "every radius +10%"
+    assert str(Cause("gear", ("a", "b"), -0.1, 1.0)) == "gear of a+b -10%"
     assert str(Finding(found.causes, confidence=CONFIDENT - 0.01)) == "no single cause"
 
 
@@ -110,7 +116,7 @@ def test_the_screening_writes_the_flagged_systems_diagnosis(arm, tmp_path):
     assert rows[0]["system"].startswith(f"flagged group ({group_of} of {flagged}") and len(rows) == 1 + flagged
     assert set(found["diagnosis"]["group_of"]) == {r["system"] for r in rows[1:] if r["cause"] != "no single cause"}
     assert [int(r["rank"]) for r in rows[1:]] == sorted(int(r["rank"]) for r in rows[1:])  # in rank order
-    assert rows[0]["cause"] == "gear of elbow_motor" and rows[0]["change"].endswith("%")
+    assert rows[0]["cause"] == "gear of elbow_motor" and -0.39 <= float(rows[0]["change"]) <= -0.21  # truth: -0.3
     assert set(found["diagnosis"]["systems"]) == {r["system"] for r in rows[1:]}
     assert (tmp_path / "diagnosis.png").stat().st_size > 1000
 
