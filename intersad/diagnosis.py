@@ -44,9 +44,9 @@ FIELDS = {"gear": ("actuator", "gear"), "damping": ("joint", "damping"), "stiffn
 SCALES = (0.33, 0.5, 0.7, 0.85, 1.0, 1.2, 1.5, 2.0, 3.0, 5.0, 10.0)
 ADDED_STIFFNESS = (0.0, 0.5, 1.0, 2.0, 3.0, 5.0, 7.5, 10.0, 15.0, 25.0, 40.0)  # N m/rad, to a joint of stiffness 0
 REFINED = 5  # a group's likeliest causes simulated again around their fitted sizes
-REFINE_STEP = 0.04  # ... at x / and x (1 + this), or +- this N m/rad where added
+REFINE_STEP = 0.04  # ... at their size divided and multiplied by 1 + this
 TAIL = 0.1  # the share of normal systems farthest out that the confidence compares with (a detector's flagged)
-CONFIDENT = 0.99  # below: "no single cause" (a pure-noise response explains as well 1% of the time)
+CONFIDENT = 0.99  # below: "no single cause" (1% of the normal tail is fitted as well)
 
 
 @dataclass(frozen=True)
@@ -305,14 +305,13 @@ class Diagnosis:
 
     def _refined(self, y: np.ndarray, names: list[str], sizes: list[float]) -> list[tuple[float, float]]:
         """``[(residual, size)]`` of ``y`` against each named cause simulated at its fitted size and a
-        step either side (x / / x ``1 + REFINE_STEP``, or +- that step of N m/rad where added): the
-        dictionary's grid is coarse where causes of a like effect differ least."""
+        step either side (divided and multiplied by ``1 + REFINE_STEP``): the dictionary's grid is
+        coarse where causes of a like effect differ least."""
         n = self._num_systems
         local, systems = [], [None] * n
         for name, size in zip(names, sizes):
             kind, elements, added = self.causes[name]
-            around = (np.maximum(size + REFINE_STEP * np.array([-1.0, 0.0, 1.0]), 1e-3) if added
-                      else size * (1 + REFINE_STEP) ** np.array([-1.0, 0.0, 1.0]))
+            around = max(size, 1e-3) * (1 + REFINE_STEP) ** np.array([-1.0, 0.0, 1.0])
             local.append(around)
             systems += [Defect(_edit(kind, elements, float(a), added), name=name) for a in around for _ in range(n)]
         td = self._probe_quietly(FleetEnv(self._body, systems, obs_noise=0.0, paired=n, seed=self._seed,
