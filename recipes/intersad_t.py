@@ -303,6 +303,7 @@ def main(cfg: DictConfig) -> None:
                 except ValueError:  # an edit of no diagnosis kind: diagnosed, not measured
                     truth = None
                 row = measure(diagnosis, m, test_fleet(cfg.test.seed, value, noise), truth, single, seed=cfg.test.seed)
+                del row["seconds"]  # wall time: a resumed run's results.json is an uninterrupted one's
                 rows.append({"defect": defect.name, "seed": m.seed, **({"obs_noise": noise} if len(noises) > 1 else {}),
                              **row})
         return {"rows": rows, "summary": summary(rows)}

@@ -264,7 +264,7 @@ def test_test_defects_give_one_table_each(tmp_path):
     rows = results["diagnosis"]["rows"]
     assert [(r["defect"], r["seed"]) for r in rows] == [("thick_cheetah", 0), ("weak_back_actuators_cheetah", 0)]
     assert rows[0]["truth"] == "radius +0.087 (8)" and rows[1]["truth"] == "gear -0.13 (3)"
-    assert all(isinstance(r["top1"], bool) and 0 <= r["systems"] <= 1 for r in rows)
+    assert all(isinstance(r["top1"], bool) and 0 <= r["systems"] <= 1 and "seconds" not in r for r in rows)
     assert results["diagnosis"]["summary"]["defects"] == 2
     assert runs[0]["methods"]["RS-iForest"] != runs[1]["methods"]["RS-iForest"]  # other defects, other tables
     for r in runs:
