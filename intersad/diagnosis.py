@@ -173,7 +173,7 @@ class Diagnosis:
         self.causes = candidate_causes(body, kinds)
         if not self.causes:
             raise ValueError(f"Diagnosis: body {body.name!r} has no element of kinds {list(kinds)}")
-        self.policy, self.feature, self.encoder = policy, feature, encoder  # (the probe: _probe_quietly)
+        self.policy, self.feature, self.encoder = policy, feature, encoder
         n = num_systems
         # One fleet of curves: the nominal body, then every cause at every size but the nominal one.
         self._sizes = {name: np.array([s for s in (ADDED_STIFFNESS if added else SCALES)])
