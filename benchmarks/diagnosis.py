@@ -35,13 +35,11 @@ from omegaconf import OmegaConf
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
 
-import intersad  # noqa: E402
 from components import registry  # noqa: E402
+from components.cli import PROBE_SETTINGS, checkpoint_method  # noqa: E402
+from intersad.checkpoint import load_checkpoint  # noqa: E402
 from intersad.diagnosis import Diagnosis, measure, random_probe, summary, table, true_cause  # noqa: E402
 from intersad.evaluation import Method  # noqa: E402
-from intersad.probes import OpenLoopSequence  # noqa: E402
-
-SETTINGS = ("obs_noise", "control_timestep", "reset", "mass", "horizon", "backend")
 
 
 def shipped(body: str) -> list:
@@ -58,18 +56,13 @@ def probes(body: str, root: str | None) -> list[tuple[str, Method, dict]]:
         preset = OmegaConf.load(REPO / f"recipes/config/intersad_t/body/{body}.yaml")
         env = OmegaConf.to_container(OmegaConf.merge(OmegaConf.load(REPO / "recipes/config/intersad_t/config.yaml").env,
                                                      preset.get("env", {})), resolve=True)
-        action_dim = registry.body(body).action_dim
-        sequence = torch.rand(env["horizon"], action_dim, generator=torch.Generator().manual_seed(0)) * 2 - 1
-        return [("random", Method("random", OpenLoopSequence(sequence), registry.build("detector", "iforest"),
-                                  "response"), env)]
+        sequence = random_probe(env["horizon"], registry.body(body).action_dim, seed=0)
+        return [("random", Method("random", sequence, registry.build("detector", "iforest"), "response"), env)]
     found = sorted(Path(root).glob("checkpoints/intersad_t/seed*/checkpoint.pt"))
     if not found:
         raise SystemExit(f"--root={root}: no checkpoints/intersad_t/seed<S>/checkpoint.pt in it")
-    out = []
-    for path in found:
-        state = torch.load(path, weights_only=True, map_location="cpu")
-        out.append((path.parent.name, intersad.load_method(path), state["config"]["env"]))
-    return out
+    states = [(path.parent.name, load_checkpoint(path)) for path in found]  # data only, checked before use
+    return [(label, checkpoint_method(state), state["config"]["env"]) for label, state in states]
 
 
 def measure_body(body: str, label: str, method: Method, env: dict, num_systems: int, fleet_seed: int,
@@ -77,7 +70,7 @@ def measure_body(body: str, label: str, method: Method, env: dict, num_systems: 
     """``intersad.diagnosis.measure`` on every shipped defect of ``body``: systems flagged by
     ``method``, diagnosed under a random probe of the diagnosis's own (``own_probe``, drawn from
     ``seed``) or under ``method``'s."""
-    settings = {k: env[k] for k in SETTINGS if k in env}
+    settings = {k: env[k] for k in PROBE_SETTINGS if k in env}  # the probe's, as intersad screen runs it
     if small:
         settings.update(num_systems=1, num_normal=16, null_systems=100)
     nominal = registry.body(body)
@@ -88,8 +81,7 @@ def measure_body(body: str, label: str, method: Method, env: dict, num_systems: 
     rows = []
     for which, defect in shipped(body):
         fleet = registry.make_fleet(env, defect=defect, num_systems=num_systems, anomaly_ratio=0.1, seed=fleet_seed)
-        row = measure(diagnosis, method, fleet, true_cause(registry.body(body), defect), which == "single_part",
-                      seed=fleet_seed)
+        row = measure(diagnosis, method, fleet, true_cause(nominal, defect), which == "single_part", seed=fleet_seed)
         rows.append(dict(defect=defect.name, seed=label, set=which, built=built, **row))
     return rows
 

@@ -138,8 +138,33 @@ def candidate_causes(body: Body, kinds=KINDS) -> dict[str, tuple[str, tuple[str,
     return out
 
 
-def _edit(kind: str, elements: tuple[str, ...], size: float, added: bool) -> SpecEdit:
+def _edit(kind: str, elements: tuple[str, ...], added: bool, size: float) -> SpecEdit:
     return SpecEdit(*FIELDS[kind], elements, **({"add": size} if added else {"scale": size}))
+
+
+def _closest(y: np.ndarray, curves: np.ndarray, segments: np.ndarray | None = None):
+    """Each response ``y [M, F]`` against each polyline of ``curves [C, G, F]`` (``segments [C, G-1]``:
+    those to use, default all): the squared distance ``[M, C]`` to its closest point and that
+    point's position ``[M, C]`` (fractional index into the G points)."""
+    start, step = curves[:, :-1], np.diff(curves, axis=1)  # [C, G-1, F]
+    length2 = np.maximum((step ** 2).sum(-1), 1e-12)
+    along = np.einsum("mf,cgf->mcg", y, step) - (start * step).sum(-1)  # (y - start) . step
+    t = np.clip(along / length2, 0.0, 1.0)
+    near = (y ** 2).sum(-1)[:, None, None] - 2 * np.einsum("mf,cgf->mcg", y, start) + (start ** 2).sum(-1)
+    residual = near - 2 * t * along + t ** 2 * length2  # |y - start - t step|^2
+    if segments is not None:
+        residual = np.where(segments, residual, np.inf)
+    best = residual.argmin(-1)
+    take = lambda a: np.take_along_axis(a, best[..., None], -1)[..., 0]  # noqa: E731
+    return np.maximum(take(residual), 0.0), best + take(t)
+
+
+def _interpolate(sizes: np.ndarray, position: float, added: bool) -> float:
+    """The size at fractional index ``position`` of ``sizes``: linear where ``added``, else on a log scale."""
+    i = min(int(position), len(sizes) - 2)
+    a, b = (sizes[i], sizes[i + 1]) if added else (np.log(sizes[i]), np.log(sizes[i + 1]))
+    size = a + (position - i) * (b - a)
+    return float(size if added else np.exp(size))
 
 
 class Diagnosis:
@@ -182,11 +207,9 @@ class Diagnosis:
         for name, (kind, elements, added) in self.causes.items():
             for size in self._sizes[name]:
                 if size != (0.0 if added else 1.0):
-                    systems += [Defect(_edit(kind, elements, float(size), added), name=name)] * n
+                    systems += [Defect(_edit(kind, elements, added, float(size)), name=name)] * n
         self._body, self._fleet_kwargs, self._seed, self._num_systems = body, fleet_kwargs, seed, n
-        td = self._probe_quietly(FleetEnv(body, systems, obs_noise=0.0, paired=n, seed=seed, **fleet_kwargs))
-        x = features(td, kind=feature, encoder=encoder).reshape(len(systems) // n, n, -1).mean(axis=1)
-        lost = unstable_systems(td).reshape(-1, n).any(axis=1)  # [points]: a point with an unstable system
+        x, lost = self._paired_means(systems)
         normal = FleetEnv(body, [None] * num_normal, obs_noise=0.0, seed=seed + 1, **fleet_kwargs)
         x_normal = features(probe(normal, policy), kind=feature, encoder=encoder)
         self.mean = x_normal.mean(axis=0)
@@ -218,16 +241,7 @@ class Diagnosis:
     def _fit(self, y: np.ndarray):
         """Each response ``y [M, F]`` (whitened) against each curve: residual ``[M, C]`` at its closest
         point and that point's position ``[M, C]`` (fractional index into the cause's sizes)."""
-        start, step = self._curves[:, :-1], np.diff(self._curves, axis=1)  # [C, G-1, F]
-        length2 = np.maximum((step ** 2).sum(-1), 1e-12)
-        along = np.einsum("mf,cgf->mcg", y, step) - (start * step).sum(-1)  # (y - start) . step
-        t = np.clip(along / length2, 0.0, 1.0)
-        near = (y ** 2).sum(-1)[:, None, None] - 2 * np.einsum("mf,cgf->mcg", y, start) + (start ** 2).sum(-1)
-        residual = near - 2 * t * along + t ** 2 * length2  # |y - start - t step|^2
-        residual = np.where(self._segments, residual, np.inf)
-        best = residual.argmin(-1)
-        take = lambda a: np.take_along_axis(a, best[..., None], -1)[..., 0]  # noqa: E731
-        return np.maximum(take(residual), 0.0), best + take(t)
+        return _closest(y, self._curves, self._segments)
 
     def _explained(self, y: np.ndarray):
         """Residuals and positions (``_fit``) of ``y``, and the share of each row's squared deviation
@@ -250,31 +264,27 @@ class Diagnosis:
         return (null[None, :] < explained[:, None]).mean(-1)
 
     def _size(self, name: str, position: float) -> float:
-        sizes, added = self._sizes[name], self.causes[name][2]
-        i = min(int(position), len(sizes) - 2)
-        t = position - i
-        if added:
-            return float(sizes[i] + t * (sizes[i + 1] - sizes[i]))
-        return float(np.exp(np.log(sizes[i]) + t * (np.log(sizes[i + 1]) - np.log(sizes[i]))))
+        return _interpolate(self._sizes[name], position, self.causes[name][2])
+
+    def _ranked(self, residual: np.ndarray, sizes, weight: float, top: int) -> tuple[Cause, ...]:
+        """The ``top`` causes of one response by ``residual [C]`` (their sizes ``sizes[c]``), each with
+        its probability: a Gaussian likelihood of ``weight`` systems, softmax over causes."""
+        log_like = -0.5 * weight * residual
+        prob = np.exp(log_like - log_like.max())
+        prob /= prob.sum()
+        names, causes = list(self.causes), []
+        for c in np.argsort(residual, kind="stable")[:top]:
+            kind, elements, added = self.causes[names[c]]
+            causes.append(Cause(kind, elements, sizes[c] if added else sizes[c] - 1.0, float(prob[c]), added,
+                                names[c].endswith("/*")))
+        return tuple(causes)
 
     def _findings(self, y: np.ndarray, weight: float, top: int) -> list[Finding]:
         residual, position, explained = self._explained(y)
         confidence = self._confidence(explained, int(weight))
-        log_like = -0.5 * weight * residual
-        prob = np.exp(log_like - log_like.max(-1, keepdims=True))
-        prob /= prob.sum(-1, keepdims=True)
         names = list(self.causes)
-        out = []
-        for m in range(len(y)):
-            order = np.argsort(residual[m], kind="stable")[:top]
-            causes = []
-            for c in order:
-                kind, elements, added = self.causes[names[c]]
-                size = self._size(names[c], position[m, c])
-                causes.append(Cause(kind, elements, size if added else size - 1.0, float(prob[m, c]), added,
-                                    names[c].endswith("/*")))
-            out.append(Finding(tuple(causes), float(confidence[m])))
-        return out
+        return [Finding(self._ranked(residual[m], [self._size(n, p) for n, p in zip(names, position[m])], weight,
+                                     top), float(confidence[m])) for m in range(len(y))]
 
     def systems(self, x: np.ndarray, top: int = 3) -> list[Finding]:
         """A ``Finding`` for each row of ``x [M, F]``: one system's response (``features`` of its probe)."""
@@ -288,47 +298,36 @@ class Diagnosis:
         weight = float(len(x))
         residual, position, explained = self._explained(y)
         names = list(self.causes)
+        sizes = [self._size(n, p) for n, p in zip(names, position[0])]
         best = np.argsort(residual[0], kind="stable")[:REFINED]
-        sizes = {c: self._size(names[c], position[0, c]) for c in range(len(names))}
-        refined = self._refined(y[0], [names[c] for c in best], [sizes[c] for c in best])
-        for c, (r, size) in zip(best, refined):
+        for c, (r, size) in zip(best, self._refined(y, [names[c] for c in best], [sizes[c] for c in best])):
             residual[0, c], sizes[c] = r, size
-        log_like = -0.5 * weight * residual[0]
-        prob = np.exp(log_like - log_like.max())
-        prob /= prob.sum()
-        causes = []
-        for c in np.argsort(residual[0], kind="stable")[:top]:
-            kind, elements, added = self.causes[names[c]]
-            causes.append(Cause(kind, elements, sizes[c] if added else sizes[c] - 1.0, float(prob[c]), added,
-                                names[c].endswith("/*")))
-        return Finding(tuple(causes), float(self._confidence(explained, int(weight))[0]))
+        return Finding(self._ranked(residual[0], sizes, weight, top),
+                       float(self._confidence(explained, int(weight))[0]))
 
     def _refined(self, y: np.ndarray, names: list[str], sizes: list[float]) -> list[tuple[float, float]]:
-        """``[(residual, size)]`` of ``y`` against each named cause simulated at its fitted size and a
-        step either side (divided and multiplied by ``1 + REFINE_STEP``): the dictionary's grid is
-        coarse where causes of a like effect differ least."""
+        """``[(residual, size)]`` of ``y [1, F]`` against each named cause simulated at its fitted size
+        and a step either side (divided and multiplied by ``1 + REFINE_STEP``): the dictionary's grid
+        is coarse where causes of a like effect differ least."""
         n = self._num_systems
-        local, systems = [], [None] * n
-        for name, size in zip(names, sizes):
-            kind, elements, added = self.causes[name]
-            around = max(size, 1e-3) * (1 + REFINE_STEP) ** np.array([-1.0, 0.0, 1.0])
-            local.append(around)
-            systems += [Defect(_edit(kind, elements, float(a), added), name=name) for a in around for _ in range(n)]
+        around = [max(size, 1e-3) * (1 + REFINE_STEP) ** np.array([-1.0, 0.0, 1.0]) for size in sizes]
+        systems = [None] * n + [Defect(_edit(*self.causes[name], float(a)), name=name)
+                                for name, local in zip(names, around) for a in local for _ in range(n)]
+        x, _ = self._paired_means(systems)
+        curves = ((x[1:] - x[0]) @ self._whiten).reshape(len(names), 3, -1)  # [causes, 3 sizes, F]
+        residual, position = _closest(y, curves)
+        return [(float(residual[0, i]), _interpolate(local, position[0, i], self.causes[name][2]))
+                for i, (name, local) in enumerate(zip(names, around))]
+
+    def _paired_means(self, systems: list) -> tuple[np.ndarray, np.ndarray]:
+        """``systems`` (the nominal body first, then each change, ``num_systems`` apiece, paired with
+        the nominal ones' initial states) probed without noise: each block's mean response ``[blocks,
+        F]``, and which blocks had a system go unstable ``[blocks]``."""
+        n = self._num_systems
         td = self._probe_quietly(FleetEnv(self._body, systems, obs_noise=0.0, paired=n, seed=self._seed,
                                           **self._fleet_kwargs))
         x = features(td, kind=self.feature, encoder=self.encoder).reshape(len(systems) // n, n, -1).mean(axis=1)
-        points = ((x[1:] - x[0]) @ self._whiten).reshape(len(names), 3, -1)  # [causes, 3, F]
-        out = []
-        for around, curve in zip(local, points):
-            start, step = curve[:-1], np.diff(curve, axis=0)  # the two segments between the three sizes
-            t = np.clip(((y - start) * step).sum(-1) / np.maximum((step ** 2).sum(-1), 1e-12), 0.0, 1.0)
-            residual = ((y - start - t[:, None] * step) ** 2).sum(-1)
-            g = int(residual.argmin())
-            log = not self.causes[names[len(out)]][2]
-            a, b = (np.log(around[g]), np.log(around[g + 1])) if log else (around[g], around[g + 1])
-            size = a + t[g] * (b - a)
-            out.append((float(residual[g]), float(np.exp(size) if log else size)))
-        return out
+        return x, unstable_systems(td).reshape(-1, n).any(axis=1)
 
     def _probe_quietly(self, fleet):
         """``probe(fleet, self.policy)``: bodies changed far enough go unstable, which MuJoCo says through
@@ -433,9 +432,9 @@ def measure(diagnosis: Diagnosis, method, fleet, truth: Truth | None, single_par
     flagged[order], labels[order] = flags, td.get(keys.LABEL)[:, 0].numpy()
     x = diagnosis.responses(fleet, seed) if diagnosis.policy is not method.policy(0) else _by_system(
         features(td, kind=method.feature, encoder=method.encoder), order)
-    found = diagnosis.flagged(x[flagged])[0] if flagged.any() else None
+    found, each, _ = diagnosis.flagged(x[flagged]) if flagged.any() else (None, [], None)
     seconds = time.perf_counter() - start
-    mistaken = diagnosis.systems(x[flagged & ~labels]) if (flagged & ~labels).any() else []
+    mistaken = [f for f, normal in zip(each, ~labels[flagged]) if normal]  # the flagged normal systems'
     row = dict(group=str(found) if found else "nothing flagged", confidence=found.confidence if found else None,
                truth=None, top1=None, top3=None, change=None, systems=None, flagged=int(flagged.sum()),
                flagged_normal=len(mistaken), no_single_cause=sum(not f.single_cause for f in mistaken), seconds=seconds)
