@@ -41,9 +41,9 @@ sys.path.insert(0, str(Path(__file__).resolve().parents[1]))
 from components import registry  # noqa: E402
 from components.registry import DEFAULT_DEFECT, DEFECT_SETS, DEFECTS  # noqa: E402
 from intersad import keys  # noqa: E402
+from intersad.defect_edits import Defect, defect_from_config  # noqa: E402
 from intersad.evaluation import Method, probe, score  # noqa: E402
 from intersad.probes import SharedRandomSequence  # noqa: E402
-from intersad.spec_edits import Defect, defect_from_config  # noqa: E402
 
 BODY_PRESETS = Path(__file__).resolve().parents[1] / "recipes" / "config" / "intersad_t" / "body"
 

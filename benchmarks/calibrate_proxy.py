@@ -58,7 +58,7 @@ def medians(body: Body, kind: str, widths, sequences: int, seed: int, horizon: i
     out = {}
     for w in widths:
         ranges = PerturbationRanges(**{k: (widened(kind, w) if k == kind else None) for k in KINDS})
-        proxy = SensitivityProxy(body, ranges=ranges, detectors=registry.detectors(["iforest"]),
+        proxy = SensitivityProxy(body, ranges=ranges, detectors=registry.named_detectors(["iforest"]),
                                  feature="response", seed=seed, horizon=horizon, **proxy_kwargs)
         action_dim = proxy.fleet.action_spec.shape[-1]
         with warnings.catch_warnings():

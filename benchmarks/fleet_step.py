@@ -106,7 +106,7 @@ def main() -> None:
         "fast_over_reference": round(fast_rate / reference_rate, 2),
         "fast_over_raw": round(fast_rate / raw, 3),
         "rounds": {k: [round(v, 1) for v in vs] for k, vs in rounds.items()},
-        "nthread": fast._sim.batch.nthread,
+        "nthread": fast.simulator.batch.nthread,
         "load_avg_1m": os.getloadavg()[0],  # other processes on the machine slow the threaded fast path most
     }))
 

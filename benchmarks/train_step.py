@@ -81,7 +81,7 @@ def floor(cfg, k: int, iterations: int = 200) -> dict:
     fleet = registry.make_fleet(cfg.env, num_systems=k * cfg.train.num_systems, anomaly_ratio=0.0, seed=0,
                                 num_probe=k * B)
     S, A = fleet.observation_spec[OBS].shape[-1], fleet.action_spec.shape[-1]
-    batch, frame_skip = fleet._sim.batch, fleet._sim.frame_skip
+    batch, frame_skip = fleet.simulator.batch, fleet.simulator.frame_skip
     fleet.reset()  # every slot holds one of the fleet's systems, at its initial state
     batch.bind("ctrl")[:] = 0.5
     g = torch.Generator().manual_seed(0)

@@ -17,7 +17,7 @@ Mass follows the fleet's ``mass`` setting (density-consistent by default: thicke
 
 from __future__ import annotations
 
-from intersad.spec_edits import Defect, actuator_gear, geom_density, geom_radius, joint_damping, joint_stiffness
+from intersad.defect_edits import Defect, actuator_gear, geom_density, geom_radius, joint_damping, joint_stiffness
 
 _LEGS = [f"{part}_{leg}" for leg in ("front_left", "front_right", "back_right", "back_left")
          for part in ("thigh", "shin", "foot")]

@@ -26,11 +26,10 @@ import torch
 from tensordict import TensorDictBase
 from tensordict.nn import TensorDictModule
 from torch import nn
-from torch._C._functorch import is_batchedtensor
 from torchrl.modules import MLP
 
 from intersad import keys
-from intersad.population import member_linear, member_rows
+from intersad.stacking import is_vmapped, member_linear, member_rows
 
 #: Per-body (LSTM hidden H, per-step embedding d) of the paper; hopper is sized like walker.
 BODY_SIZES = {
@@ -46,7 +45,7 @@ REWARD_HIDDEN = 256  # InterSAD-R's LSTM width
 
 def _apply_on_sequences(fn, x: torch.Tensor) -> torch.Tensor:
     """Run ``fn`` on ``x [..., T, F]`` as one batch of sequences ``[N, T, F]`` (a population's
-    members stay member-major: ``intersad.population``)."""
+    members stay member-major: ``intersad.stacking``)."""
     lead, (T, F) = x.shape[:-2], x.shape[-2:]
     y = fn(x.reshape(-1, T, F))
     return y.reshape(*lead, T, y.shape[-1])
@@ -57,7 +56,7 @@ class _RecurrentSeq(nn.Module):
     """Linear -> 1-layer RNN(H) -> Linear at every step (the paper's encoder and decoder)."""
 
     rnn_class: type[nn.RNNBase]
-    member_batched = True  # intersad.population: runs on a population's stacked weights too
+    member_batched = True  # intersad.stacking: runs on a population's stacked weights too
 
     def __init__(self, in_dim: int, out_dim: int, hidden: int, horizon: int | None = None,
                  init_scale: float | None = None):
@@ -76,9 +75,9 @@ class _RecurrentSeq(nn.Module):
 
     def _recur(self, x: torch.Tensor) -> torch.Tensor:
         w = self.rnn.weight_hh_l0
-        if w.dim() == 2 and not is_batchedtensor(w):
+        if w.dim() == 2 and not is_vmapped(w):
             return self.rnn(x)[0]
-        # A population's stacked weights (intersad.population), or under torch.vmap, where torch's
+        # A population's stacked weights (intersad.stacking), or under torch.vmap, where torch's
         # fused RNN kernel has no batching rule: the same recurrence, step by step, in as few ops as it takes.
         return torch.stack(list(self._unrolled(x)), 1)
 
@@ -120,7 +119,7 @@ class MLPSeq(nn.Module):
     The horizon is fixed at construction.
     """
 
-    member_batched = True  # intersad.population: its layers are nn.Linear, run on stacked weights too
+    member_batched = True  # intersad.stacking: its layers are nn.Linear, run on stacked weights too
 
     def __init__(self, in_dim: int, out_dim: int, hidden: int, horizon: int | None = None, depth: int = 2):
         super().__init__()
@@ -203,7 +202,7 @@ class AffineNormalizer(nn.Module):
     def forward(self, x: torch.Tensor) -> torch.Tensor:
         if self.loc.dim() == 1:
             return (x - self.loc) / self.scale
-        rows = member_rows(x, self.loc.shape[0])  # a population's buffers [K, d] (intersad.population)
+        rows = member_rows(x, self.loc.shape[0])  # a population's buffers [K, d] (intersad.stacking)
         return ((rows - self.loc.unsqueeze(1)) / self.scale.unsqueeze(1)).reshape(x.shape)
 
 

@@ -14,7 +14,7 @@ the user's own takes the same arguments as the shipped ones (``CONTEXT`` lists t
 the part does not take or a ``_target_`` that does not import, before anything trains.
 
 Bodies and defects accept more: a body may be the path of an MJCF file
-(``components.bodies.mjcf_body``), a defect a list of edits (``intersad.spec_edits.defect_from_config``);
+(``components.bodies.mjcf_body``), a defect a list of edits (``intersad.defect_edits.defect_from_config``);
 ``make_fleet`` builds a fleet from an ``env`` config section.
 
 The framework (``intersad/``) takes built objects only: it never imports this package.
@@ -22,8 +22,10 @@ The framework (``intersad/``) takes built objects only: it never imports this pa
 
 from __future__ import annotations
 
+import functools
 import importlib
 import inspect
+import json
 import os
 from typing import Any, Callable, Mapping
 
@@ -34,12 +36,13 @@ from omegaconf import DictConfig, ListConfig, OmegaConf
 
 from components import bodies, defects, detectors, encoders, policies, users
 from intersad import fleet as fleets
-from intersad.anomalies import RewardBias, RewardScale, choose_anomalous
 from intersad.body_contract import Body
 from intersad.config import ConfigError
+from intersad.defect_edits import Defect, DefectError, as_defect
 from intersad.detectors import seeded
 from intersad.probes import OpenLoopSequence
-from intersad.spec_edits import Defect, DefectError, as_defect
+from intersad.reward_anomalies import RewardBias, RewardScale
+from intersad.systems_env import choose_anomalous
 
 BODIES: dict[str, Body] = {b.name: b for b in (bodies.CHEETAH, bodies.WALKER, bodies.HOPPER, bodies.QUADRUPED,
                                                 bodies.ANT)}
@@ -178,7 +181,7 @@ def key(value) -> str:
     return kw["_target_"] if name is None else name
 
 
-def detectors(values, name=None) -> dict:
+def named_detectors(values, name=None) -> dict:
     """``{name(value): detector}`` of a list of detector config values: by ``key`` (``proxy.detectors``,
     whose choice a search records) or by ``label`` (the rows of ``baselines.detectors``); names must differ."""
     name = name or key
@@ -208,9 +211,9 @@ def rule(part: str, many: bool = False, min_len: int = 1):
         if name is None:
             target = kw.pop("_target_")
             try:
-                from hydra._internal.utils import _locate
+                from hydra.utils import get_object
 
-                target = _locate(target)
+                target = get_object(target)
             except Exception as e:  # ImportError or hydra's own, for a path that names nothing
                 return f"_target_ {target!r} does not import: {' '.join(str(e).split())[:200]}"
         elif name not in names:
@@ -245,6 +248,16 @@ def _dry_build(part: str, value) -> str | None:
     an argument of the wrong type or value fails here, not after hours of training."""
     if part not in _DRY_CONTEXT and part != "detector":
         return None  # user simulators load model files, reward anomalies need a fleet: built with their fleet
+    if isinstance(value, (DictConfig, ListConfig)):
+        value = OmegaConf.to_container(value, resolve=True)
+    return _dry_built(part, json.dumps(value, sort_keys=True))
+
+
+@functools.lru_cache(maxsize=256)
+def _dry_built(part: str, value: str) -> str | None:
+    """``_dry_build`` of a value (as JSON), once per process: a config is checked again and again (every
+    job of a sweep, each ``validate`` of a test), a detector's fit costs ~0.2 s."""
+    value = json.loads(value)
     state = np.random.get_state()
     try:
         with torch.random.fork_rng():
@@ -361,7 +374,7 @@ def make_proxy(cfg, seed: int, fresh: int = 0, surrogates: bool = True):
     p = cfg.proxy
     ranges = PerturbationRanges(**{k: (None if p[k] is None else tuple(p[k])) for k in KINDS})
     protocol = {k: cfg.env[k] for k in ("obs_noise", "control_timestep", "reset", "mass", "horizon", "backend")}
-    fitted = detectors(p.detectors)
+    fitted = named_detectors(p.detectors)
     stand_ins = {k: build("detector", v) for k, v in p.surrogates.items() if k in fitted} if surrogates else {}
     return SensitivityProxy(body(cfg.env.body), ranges=ranges, num_normal=p.num_normal, per_group=p.per_group,
                             draws=p.draws, detectors=fitted, surrogates=stand_ins, parts=p.parts,

@@ -92,7 +92,7 @@ _LAZY = {
     "defect": "components.registry",
     "SensitivityProxy": "intersad.sensitivity",
     "PartSensitivity": "intersad.sensitivity",
-    "SignalToNoise": "intersad.sensitivity",
+    "SignalToNoise": "intersad.signal_to_noise",
     "Diagnosis": "intersad.diagnosis",
     "search_probe": "intersad.probe_search",
     "SearchSchedule": "intersad.probe_search",

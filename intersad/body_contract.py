@@ -4,7 +4,7 @@ A body is an MJCF model (as an editable ``mujoco.MjSpec``) plus its task semanti
 batch: an observation and a reward computed from the arrays that native stepping returns (state
 and ``sensordata`` of n systems at once, wrapped in a ``Readout``), a control step, and the two
 reset distributions a fleet can draw from ("paper" and "dm_control"). Concrete bodies live in
-``components/bodies.py``; defects (how one system differs) in ``intersad/spec_edits.py``.
+``components/bodies.py``; defects (how one system differs) in ``intersad/defect_edits.py``.
 
 This module must not step physics, hold systems, or know about TorchRL.
 """
@@ -81,6 +81,13 @@ class Body:
 
 
 @functools.lru_cache(maxsize=None)
+def as_body(body) -> Body:
+    """``body`` itself, checked to be a ``Body`` (a name is resolved by ``components/registry.py``, not here)."""
+    if not isinstance(body, Body):
+        raise TypeError(f"body={body!r}: expected a Body (a shipped one's name resolves in components/registry.py)")
+    return body
+
+
 def _nominal_spec(body: Body) -> mujoco.MjSpec:
     # Parsing costs ~1 ms; a copy of the parsed spec ~0.1 ms.
     return body.spec()

@@ -190,12 +190,12 @@ def check_targets(value, path: Path, where: str = "") -> None:
 
 
 def _unsafe(target) -> str | None:
-    from hydra._internal.utils import _locate
+    from hydra.utils import get_object
 
     if not isinstance(target, str):
         return "not a dotted class path"
     try:
-        obj = _locate(target)
+        obj = get_object(target)
     except Exception:  # hydra's own error for a path that names nothing
         return "which does not import here"
     if not isinstance(obj, type):

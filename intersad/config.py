@@ -5,7 +5,7 @@ A recipe declares a rule per key (``{"train.batch_size": integer(min=2), ...}``)
 as the user types it on the command line: ``train.batch_size=0: must be an int >= 2``. Wrapped in
 ``one_line_errors``, a recipe prints that line and exits with status 2 (``HYDRA_FULL_ERROR=1``
 shows the traceback instead). Keys a component's own dataclass checks are checked by building it
-(``search_schedule``, ``train_schedule``), sizes against this machine's memory by ``memory_fits``,
+(``schedule_check``), sizes against this machine's memory by ``memory_fits``,
 and what Hydra itself refuses (an unknown key or preset, a malformed override) by
 ``checked_overrides``, over ``@hydra.main``, in the same one line.
 """
@@ -16,6 +16,7 @@ import argparse
 import dataclasses
 import difflib
 import functools
+import importlib
 import inspect
 import math
 import os
@@ -254,7 +255,7 @@ def recipe_rules(*, features) -> dict[str, Rule]:
     return {
         "seed": integer(min=0), "run_dir": text, "progress": boolean, "torch_threads": integer(min=1),
         "train.seeds": seeds, "train.num_systems": integer(min=2), "train.batch_size": integer(min=2),
-        # the rest of train.* is TrainSchedule's (train_schedule); a recipe trains one iteration at least,
+        # the rest of train.* is TrainSchedule's (schedule_check); a recipe trains one iteration at least,
         # as a method's checkpoint, which score.py reads, is written at its last
         "train.iterations": integer(min=1),
         "model.hidden": integer(min=1), "model.embed_dim": integer(min=1),
@@ -279,29 +280,28 @@ def _schedule_problem(cls, section: str, values: dict) -> str | None:
         return str(e)
 
 
-def search_schedule(cfg: DictConfig) -> str | None:
-    """``search.*``, checked by ``SearchSchedule`` itself, built as the run builds it."""
-    from intersad.probe_search import SearchSchedule
+def schedule_check(section: str, target: str, *, whole: bool) -> Callable[[DictConfig], str | None]:
+    """The check of ``section.*`` by the schedule dataclass ``target`` (``"module:Class"``) itself, built
+    as the run builds it, so that a value it refuses is refused up front with its own message. Deferred:
+    the class is imported at the first check (it imports torch). ``whole``: the section holds the
+    schedule's settings alone (``search``), else its keys are those of the section the dataclass has
+    (``train``, which holds fleet sizes too), each required."""
 
-    return _schedule_problem(SearchSchedule, "search", OmegaConf.to_container(cfg.search, resolve=True))
+    def check(cfg: DictConfig) -> str | None:
+        module, name = target.split(":")
+        cls = getattr(importlib.import_module(module), name)
+        if whole:
+            return _schedule_problem(cls, section, OmegaConf.to_container(cfg[section], resolve=True))
+        values = {f.name: OmegaConf.select(cfg, f"{section}.{f.name}", default=_MISSING)
+                  for f in dataclasses.fields(cls)}
+        missing = [k for k, v in values.items() if v is _MISSING]
+        if missing:
+            return f"{section}.{missing[0]}: missing from the config"
+        return _schedule_problem(cls, section, values)
 
-
-search_schedule.deferred = True  # imports torch: checked after the plain rules
-
-
-def train_schedule(cfg: DictConfig) -> str | None:
-    """``train.*``'s schedule keys, checked by ``TrainSchedule`` itself, built as the run builds it."""
-    from intersad.training import TrainSchedule
-
-    values = {f.name: OmegaConf.select(cfg, f"train.{f.name}", default=_MISSING)
-              for f in dataclasses.fields(TrainSchedule)}
-    missing = [k for k, v in values.items() if v is _MISSING]
-    if missing:
-        return f"train.{missing[0]}: missing from the config"
-    return _schedule_problem(TrainSchedule, "train", values)
-
-
-train_schedule.deferred = True  # imports torch: checked after the plain rules
+    check.deferred = True  # imports torch: checked after the plain rules
+    check.__name__ = f"{section}_schedule"
+    return check
 
 
 MIN_TEST_ANOMALIES = 5
@@ -483,13 +483,13 @@ def _check_overrides(directory: Path, config_name: str, argv: list[str], whole: 
             continue
         inside_whole, adds = any(key.startswith(k + ".") for k in whole), o.is_add() or o.is_force_add()
         node = _node(base, key)
-        if node is None and not (adds and inside_whole):
+        if node is _MISSING and not (adds and inside_whole):
             close = difflib.get_close_matches(key, _paths(base), n=1, cutoff=0.6)
             owner = next((k for k in whole if key.startswith(k + ".")), None)
             hint = (f" (did you mean {close[0]}?)" if close else "") + (
                 f"; {owner} is a mapping of your own: +{o.input_line.lstrip('+')} adds the key" if owner else "")
             raise ConfigError(f"{o.input_line}: no key {key} in the config{hint}")
-        if isinstance(node, DictConfig) and key not in whole and not inside_whole and not adds:
+        if isinstance(node, dict) and key not in whole and not inside_whole and not adds:
             raise ConfigError(f"{o.input_line}: {key} is a section of the config ({', '.join(list(node)[:4])}...), "
                               f"not a value: set its keys ({key}.<key>=...)")
     try:
@@ -499,24 +499,27 @@ def _check_overrides(directory: Path, config_name: str, argv: list[str], whole: 
 
 
 def _node(cfg: DictConfig, key: str):
-    """The node at dotted ``key`` (a ``???`` value included), or None if the config has no such key."""
-    node = cfg
+    """The value at dotted ``key``, unresolved (a ``???`` or an interpolation as written), or
+    ``_MISSING`` if the config has no such key."""
+    node = OmegaConf.to_container(cfg, resolve=False)
     for part in key.split("."):
-        if isinstance(node, DictConfig) and part in node.keys():
-            node = node._get_node(part)
-        elif isinstance(node, ListConfig) and part.isdigit() and int(part) < len(node):
-            node = node._get_node(int(part))
+        if isinstance(node, dict) and part in node:
+            node = node[part]
+        elif isinstance(node, list) and part.isdigit() and int(part) < len(node):
+            node = node[int(part)]
         else:
-            return None
+            return _MISSING
     return node
 
 
 def _paths(cfg, prefix: str = "") -> list[str]:
-    out = []
     if isinstance(cfg, DictConfig):
-        for k in cfg.keys():
+        cfg = OmegaConf.to_container(cfg, resolve=False)
+    out = []
+    if isinstance(cfg, dict):
+        for k, v in cfg.items():
             out.append(prefix + str(k))
-            out += _paths(cfg._get_node(k), f"{prefix}{k}.")
+            out += _paths(v, f"{prefix}{k}.")
     return out
 
 

@@ -19,11 +19,11 @@ step; the defaults here are Lillicrap's / torchrl's instead.
 
 from __future__ import annotations
 
-import time
 from typing import Callable
 
 import torch
 from tensordict.nn import TensorDictModule, TensorDictSequential
+from torchrl import timeit
 from torchrl.collectors import Collector
 from torchrl.data import LazyMemmapStorage, TensorDictReplayBuffer
 from torchrl.envs import EnvBase, InitTracker, TransformedEnv
@@ -127,85 +127,114 @@ def train_ddpg(
     Returns:
         ``actor`` itself, trained; it holds no exploration noise, so probing with it is deterministic.
     """
-    if not (isinstance(iterations, int) and iterations >= 1):
-        raise ValueError(f"iterations must be a positive int, got {iterations!r}")
-    if not (isinstance(checkpoint_every, int) and checkpoint_every >= 1):
-        raise ValueError(f"checkpoint_every must be a positive int, got {checkpoint_every!r}")
+    for field, value in (("iterations", iterations), ("checkpoint_every", checkpoint_every)):
+        if not (isinstance(value, int) and value >= 1):
+            raise ValueError(f"{field} must be a positive int, got {value!r}")
     torch.manual_seed(seed)
-    horizon = int(env.horizon)
-    frames_per_batch = env.batch_size.numel() * horizon
+    frames_per_batch = env.batch_size.numel() * int(env.horizon)
     updates_per_iteration = frames_per_batch if updates_per_iteration is None else int(updates_per_iteration)
-
-    critic = make_critic(env, critic_hidden)
-    loss, target_update = make_loss(actor, critic, gamma=gamma, tau=tau)
-    # What DDPGLoss reads (obs, action, next obs / reward / done / terminated), less the next action,
-    # which the target actor recomputes.
-    recomputed = {(keys.NEXT, k) for k in actor.out_keys}
-    transition_keys = [k for k in loss.in_keys if k not in recomputed]
-    if any(keys.SYSTEM in (k if isinstance(k, tuple) else (k,)) for k in transition_keys):
-        raise ValueError(f"the actor or critic reads the {keys.SYSTEM!r} sub-tree: {transition_keys}")
-    explore, collect_env = make_exploration(actor, env, exploration, exploration_sigma)
-    buffer = make_replay_buffer(buffer_size, batch_size)
-    optim_actor = torch.optim.Adam(loss.actor_network_params.values(True, True), lr=lr_actor)
-    optim_critic = torch.optim.Adam(
-        loss.value_network_params.values(True, True), lr=lr_critic, weight_decay=critic_weight_decay
-    )
-    modules, optimizers = {"policy": actor, "loss": loss}, {"actor": optim_actor, "critic": optim_critic}
-    start, frames, updates = 0, 0, 0
-    if checkpointer is not None and checkpointer.exists():
-        state = checkpointer.restore(modules=modules, optimizers=optimizers, env=env, buffer=buffer)
-        start, frames, updates = state["iteration"], state["extra"]["frames"], state["extra"]["updates"]
+    learner = _Learner(env, actor, critic_hidden, gamma, tau, exploration, exploration_sigma, buffer_size, batch_size,
+                       lr_actor, lr_critic, critic_weight_decay)
+    start, frames, updates, torch_rng = learner.restore(checkpointer, env)
     rewind(logger, name, start)
     if start >= iterations:
         return actor
-    collector = Collector(
-        collect_env,
-        explore,
-        frames_per_batch=frames_per_batch,
-        total_frames=(iterations - start) * frames_per_batch,
-        init_random_frames=max(0, warmup_frames - frames),
-        auto_register_policy_transforms=False,  # make_exploration adds what OU needs
-    )
-    if start == 0:  # a resumed env continues from the checkpoint's random state instead
-        collector.set_seed(seed)
-    else:  # building the collector ran the noisy policy once: back to the checkpoint's RNG
-        torch.set_rng_state(state["torch_rng"])
-
-    def update(batch):
-        loss_value, _ = loss.loss_value(batch)
-        optim_critic.zero_grad()
-        loss_value.backward()
-        optim_critic.step()
-        loss_actor, _ = loss.loss_actor(batch)
-        optim_actor.zero_grad()
-        loss_actor.backward()
-        optim_actor.step()
-        target_update.step()
-        return loss_value.item(), loss_actor.item()
-
-    log = progress if callable(progress) else None
+    collector = learner.collector(frames_per_batch, iterations - start, max(0, warmup_frames - frames),
+                                  seed=seed, torch_rng=torch_rng)
+    log, clock = progress if callable(progress) else None, timeit(f"{name}/elapsed").start()
     bar = tqdm(total=iterations, initial=start, desc="DDPG", disable=progress is not True)
-    t0 = time.perf_counter()
     for i, data in enumerate(collector, start=start):  # data: [B, T], one episode per slot
-        buffer.extend(data.select(*transition_keys).reshape(-1))
         frames += data.numel()
-        metrics = {"return": data[keys.NEXT, keys.REWARD].sum(-2).mean().item(), "frames": frames}
-        if updates_per_iteration > 0 and len(buffer) >= max(warmup_frames, batch_size):
-            losses = [update(buffer.sample()) for _ in range(updates_per_iteration)]
-            updates += updates_per_iteration
-            metrics["loss_value"], metrics["loss_actor"] = torch.tensor(losses).mean(0).tolist()
-        metrics.update(updates=updates, time=time.perf_counter() - t0)
-        if log is not None:
-            log(i, metrics)
-        if logger is not None:
-            for key, value in metrics.items():
-                logger.log_scalar(f"{name}/time/elapsed" if key == "time" else f"{name}/{key}", value, step=i + 1)
-        bar.set_postfix({k: metrics[k] for k in ("return", "loss_value") if k in metrics}, refresh=False)
-        bar.update()
+        metrics = {"return": data[keys.NEXT, keys.REWARD].sum(-2).mean().item(), "frames": frames,
+                   **learner.learn(data, updates_per_iteration, max(warmup_frames, batch_size))}
+        updates += updates_per_iteration if "loss_value" in metrics else 0
+        metrics.update(updates=updates, time=clock.elapsed())
+        _report(i, metrics, log, logger, name, bar)
         done = i + 1 == iterations
         if checkpointer is not None and (done or (i + 1) % checkpoint_every == 0):
-            checkpointer.save(iteration=i + 1, modules=modules, optimizers=optimizers, env=env, buffer=buffer,
-                              done=done, replay_data=True, extra={"frames": frames, "updates": updates})
+            learner.save(checkpointer, env, i + 1, done, frames, updates)
     bar.close()
     collector.shutdown(close_env=False)
     return actor
+
+
+def _report(i: int, metrics: dict, log, logger, name: str, bar) -> None:
+    """Iteration ``i``'s metrics to the progress callable, the logger (``{name}/...``) and the bar."""
+    if log is not None:
+        log(i, metrics)
+    if logger is not None:
+        for key, value in metrics.items():
+            logger.log_scalar(f"{name}/time/elapsed" if key == "time" else f"{name}/{key}", value, step=i + 1)
+    bar.set_postfix({k: metrics[k] for k in ("return", "loss_value") if k in metrics}, refresh=False)
+    bar.update()
+
+
+class _Learner:
+    """DDPG's parts around ``actor``: critic and target networks, loss, exploration, transition replay,
+    optimisers; ``update(batch)`` is one gradient step of each network and the target update."""
+
+    def __init__(self, env, actor, critic_hidden, gamma, tau, exploration, exploration_sigma, buffer_size,
+                 batch_size, lr_actor, lr_critic, critic_weight_decay):
+        critic = make_critic(env, critic_hidden)
+        self.loss, self.target_update = make_loss(actor, critic, gamma=gamma, tau=tau)
+        # What DDPGLoss reads (obs, action, next obs / reward / done / terminated), less the next action,
+        # which the target actor recomputes.
+        recomputed = {(keys.NEXT, k) for k in actor.out_keys}
+        self.transition_keys = [k for k in self.loss.in_keys if k not in recomputed]
+        if any(keys.SYSTEM in (k if isinstance(k, tuple) else (k,)) for k in self.transition_keys):
+            raise ValueError(f"the actor or critic reads the {keys.SYSTEM!r} sub-tree: {self.transition_keys}")
+        self.explore, self.collect_env = make_exploration(actor, env, exploration, exploration_sigma)
+        self.buffer = make_replay_buffer(buffer_size, batch_size)
+        self.optim_actor = torch.optim.Adam(self.loss.actor_network_params.values(True, True), lr=lr_actor)
+        self.optim_critic = torch.optim.Adam(
+            self.loss.value_network_params.values(True, True), lr=lr_critic, weight_decay=critic_weight_decay
+        )
+        self.modules = {"policy": actor, "loss": self.loss}
+        self.optimizers = {"actor": self.optim_actor, "critic": self.optim_critic}
+
+    def restore(self, checkpointer, env) -> tuple[int, int, int, torch.Tensor | None]:
+        """Everything from ``checkpointer``'s checkpoint, if there is one (networks, target networks,
+        optimisers, replay contents, the env's and torch's RNG): ``(iteration, frames, updates, torch RNG)``."""
+        if checkpointer is None or not checkpointer.exists():
+            return 0, 0, 0, None
+        state = checkpointer.restore(modules=self.modules, optimizers=self.optimizers, env=env, buffer=self.buffer)
+        return state["iteration"], state["extra"]["frames"], state["extra"]["updates"], state["torch_rng"]
+
+    def save(self, checkpointer, env, iteration: int, done: bool, frames: int, updates: int) -> None:
+        checkpointer.save(iteration=iteration, modules=self.modules, optimizers=self.optimizers, env=env,
+                          buffer=self.buffer, done=done, replay_data=True, extra={"frames": frames, "updates": updates})
+
+    def collector(self, frames_per_batch: int, iterations: int, random_frames: int, seed: int,
+                  torch_rng: torch.Tensor | None) -> Collector:
+        """The collector of ``iterations`` more batches, the first ``random_frames`` uniform random (warm-up).
+        A fresh run seeds it with ``seed``; a resumed one puts torch's RNG back to ``torch_rng`` (building
+        the collector ran the noisy policy once), its env continuing from the checkpoint's random state."""
+        collector = Collector(self.collect_env, self.explore, frames_per_batch=frames_per_batch,
+                              total_frames=iterations * frames_per_batch, init_random_frames=random_frames,
+                              auto_register_policy_transforms=False)  # make_exploration adds what OU needs
+        if torch_rng is None:
+            collector.set_seed(seed)
+        else:
+            torch.set_rng_state(torch_rng)
+        return collector
+
+    def learn(self, data, updates: int, min_size: int) -> dict:
+        """Store a batch's transitions; then, once the buffer holds ``min_size``, ``updates`` updates:
+        their mean losses (nothing before)."""
+        self.buffer.extend(data.select(*self.transition_keys).reshape(-1))
+        if updates <= 0 or len(self.buffer) < min_size:
+            return {}
+        losses = [self.update(self.buffer.sample()) for _ in range(updates)]
+        return dict(zip(("loss_value", "loss_actor"), torch.tensor(losses).mean(0).tolist()))
+
+    def update(self, batch) -> tuple[float, float]:
+        loss_value, _ = self.loss.loss_value(batch)
+        self.optim_critic.zero_grad()
+        loss_value.backward()
+        self.optim_critic.step()
+        loss_actor, _ = self.loss.loss_actor(batch)
+        self.optim_actor.zero_grad()
+        loss_actor.backward()
+        self.optim_actor.step()
+        self.target_update.step()
+        return loss_value.item(), loss_actor.item()

@@ -20,19 +20,19 @@ Label-free: it reads the nominal body, the probe and the responses, never a labe
 from __future__ import annotations
 
 import logging
-import time
 import warnings
 from dataclasses import dataclass
 
 import mujoco
 import numpy as np
+from torchrl import timeit
 
 from intersad import keys
 from intersad.body_contract import Body
+from intersad.defect_edits import Defect, SpecEdit
 from intersad.evaluation import probe, unstable_systems
 from intersad.features import features
 from intersad.fleet import FleetEnv
-from intersad.spec_edits import Defect, SpecEdit
 
 KINDS = ("gear", "damping", "stiffness", "density", "radius", "length", "friction")
 # (kind, field) of each cause kind; a cause scales its elements (or, for a joint without stiffness, adds to it)
@@ -423,7 +423,7 @@ def measure(diagnosis: Diagnosis, method, fleet, truth: Truth | None, single_par
     """
     from intersad.screening import fit_and_flag
 
-    start = time.perf_counter()
+    clock = timeit("diagnosis/measure").start()
     fleet.set_seed(seed)
     td = probe(fleet, method.policy(0))
     _, flags, _ = fit_and_flag(td, method, seed)
@@ -433,7 +433,7 @@ def measure(diagnosis: Diagnosis, method, fleet, truth: Truth | None, single_par
     x = diagnosis.responses(fleet, seed) if diagnosis.policy is not method.policy(0) else _by_system(
         features(td, kind=method.feature, encoder=method.encoder), order)
     found, each, _ = diagnosis.flagged(x[flagged]) if flagged.any() else (None, [], None)
-    seconds = time.perf_counter() - start
+    seconds = clock.elapsed()
     mistaken = [f for f, normal in zip(each, ~labels[flagged]) if normal]  # the flagged normal systems'
     row = dict(group=str(found) if found else "nothing flagged", confidence=found.confidence if found else None,
                truth=None, top1=None, top3=None, change=None, systems=None, flagged=int(flagged.sum()),

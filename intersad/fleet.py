@@ -1,14 +1,11 @@
 """``FleetEnv``: N MuJoCo bodies, normal and defective, probed B at a time as one TorchRL env.
 
 Every system is the body's spec, edited by its defect (if any) and by manufacturing tolerance (if
-asked), compiled once; identical systems share one ``MjModel``. Two backends sit behind the same
-interface and start from the same states:
-
-- "fast" (default): all probed systems advance natively in threads in one persistent
-  ``mujoco.batch.Batch``, one call per control step (nstep = frame skip, closed loop), and
-  observations and rewards are computed in batch from the returned state and ``sensordata``.
-- "reference": one dm_control ``control.Environment`` per system running the suite task's own
-  observation and reward, each wrapped by TorchRL's ``DMControlWrapper``, inside a ``SerialEnv``.
+asked), compiled once; identical systems share one ``MjModel``. The physics runs on one of two
+backends of the same interface, started from the same states (``intersad.backends``): "fast"
+(default; every probed system in one ``mujoco.batch.Batch``, one native call per control step) or
+"reference" (one dm_control ``control.Environment`` per system, the suite task's own observation
+and reward, in TorchRL's ``SerialEnv``).
 
 A system whose simulation diverges is frozen at its last finite state and flagged under
 ``keys.UNSTABLE``; the rest of the fleet goes on. This module must not know about policies,
@@ -18,20 +15,15 @@ training or detectors; labels travel only under ``keys.SYSTEM`` (``SystemsEnv`` 
 from __future__ import annotations
 
 import copy
-import ctypes
 import functools
 import os
-import sys
 from typing import Sequence
 
 import mujoco
 import numpy as np
 import torch
-from mujoco.batch import Batch, SimulationError
-from tensordict import TensorDict
 
-from intersad import keys
-from intersad.anomalies import choose_anomalous
+from intersad.backends import BACKEND_CLASSES, step_backend
 from intersad.body_contract import (
     FULLPHYSICS,
     MASS_MODES,
@@ -39,17 +31,16 @@ from intersad.body_contract import (
     Body,
     Layout,
     Readout,
+    as_body,
     dm_control_state,
     paper_joint_qpos,
     paper_states,
 )
-from intersad.spec_edits import Defect, DefectError, as_defect
-from intersad.systems import SystemsEnv
+from intersad.defect_edits import Defect, DefectError, as_defect
+from intersad.systems_env import SystemsEnv, choose_anomalous
 
-BACKENDS = ("fast", "reference")
-# MuJoCo resets a diverged system (bad qpos/qvel/qacc) to its initial state with time = 0. The fast
-# backend keeps its clocks 1 s ahead, so a clock that went backwards marks such a reset.
-_CLOCK_OFFSET = 1.0
+BACKENDS = tuple(BACKEND_CLASSES)
+
 _SIZE_FIELDS = ("nq", "nv", "nu", "na", "nbody", "njnt", "ngeom", "nsite", "nsensor", "nsensordata",
                 "ntendon", "neq", "nmocap", "nuserdata", "nplugin")
 
@@ -88,12 +79,6 @@ def build_system(body: Body, defect: Defect | None, mass: str, reference: dict[s
             f"{', '.join(f'{k} {a} -> {b}' for k, (a, b) in changed.items())}: the fast backend batches only "
             f"models of identical sizes; edit parameters, do not add or remove elements")
     return model
-
-
-def _as_body(body) -> Body:
-    if not isinstance(body, Body):
-        raise TypeError(f"body={body!r}: expected a Body (a shipped one's name resolves in components/registry.py)")
-    return body
 
 
 def _check_settings(body: Body, systems: list, reset: str, mass: str, backend: str, tolerance: float) -> None:
@@ -194,7 +179,7 @@ class FleetEnv(SystemsEnv):
         device: str = "cpu",
         paired: int | None = None,
     ):
-        body = _as_body(body)
+        body = as_body(body)
         systems = [d if isinstance(d, Body) else as_defect(d) for d in systems]
         _check_settings(body, systems, reset, mass, backend, tolerance)
         if paired is not None and not (isinstance(paired, int) and 1 <= paired):
@@ -227,9 +212,9 @@ class FleetEnv(SystemsEnv):
         self.paired = paired
         if backend == "fast":
             nthread = len(os.sched_getaffinity(0)) if nthread is None else int(nthread)
-            self._sim = _FastBackend(body, self.layout, models, frame_skip, self.num_probe, nthread)
+            self._sim = BACKEND_CLASSES[backend](body, self.layout, models, frame_skip, self.num_probe, nthread)
         else:
-            self._sim = _ReferenceBackend(body, self.layout, models, frame_skip, self.num_probe)
+            self._sim = BACKEND_CLASSES[backend](body, self.layout, models, frame_skip, self.num_probe)
         self._check_observation(normal)
         if seed is not None:
             self.set_seed(seed)
@@ -281,13 +266,15 @@ class FleetEnv(SystemsEnv):
 
     def _reset_systems(self, system_index: torch.Tensor, slots: torch.Tensor) -> torch.Tensor:
         systems = system_index.numpy()
-        states = self._initial_states(systems)
+        states = self.initial_states(systems)
         return torch.from_numpy(self._sim.reset(systems, slots.numpy(), states))
 
     def _step_systems(self, action: torch.Tensor):
         return step_backend(self._sim, action)
 
-    def _initial_states(self, systems: np.ndarray) -> np.ndarray:
+    def initial_states(self, systems: np.ndarray) -> np.ndarray:
+        """The FULLPHYSICS states the ``systems`` (indices into this fleet) start a probe from, drawn
+        from this fleet's reset stream (``reset``: "paper" or "dm_control"; ``paired``)."""
         if self.paired is not None:  # one draw per pair index, shared by the systems of that index
             pair = np.asarray(systems) % self.paired
             if self.reset_mode == "paper":  # the shared draws' offsets from nominal, on each system's nominal pose
@@ -314,6 +301,15 @@ class FleetEnv(SystemsEnv):
         return self._dm_physics[id(model)]
 
     # ------------------------------------------------------------------ public extras
+    @property
+    def simulator(self):
+        """The backend stepping the probed systems (``intersad.backends``)."""
+        return self._sim
+
+    def run_on(self, simulator) -> None:
+        """Step the slots on ``simulator`` from now on: a ``BackendWindow`` of a population's shared backend."""
+        self._sim = simulator
+
     def physics_state(self) -> np.ndarray:
         """``[B, nstate]`` FULLPHYSICS states (``mujoco.mj_getState`` layout) of the probed systems now."""
         return self._sim.physics_state()
@@ -345,245 +341,19 @@ class FleetEnv(SystemsEnv):
         return factories
 
 
-def step_backend(sim, action: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-    """One control step of a backend's probed systems: float32 observations and rewards, unstable flags."""
-    obs, reward, unstable = sim.step(action.detach().cpu().numpy().astype(np.float64))
-    # cast in numpy: a torch op costs ~10x more than numpy's right after a physics step
-    obs, reward = obs.astype(np.float32), reward.astype(np.float32)
-    return torch.from_numpy(obs), torch.from_numpy(reward), torch.from_numpy(unstable)
-
-
-# ---------------------------------------------------------------------------- fast backend
-def _models_without_actuation(models) -> list[mujoco.MjModel]:
-    """Per model, a copy with actuation disabled: dm_control's after-reset forward runs that way."""
-    copies = {}
-    for m in models:
-        if id(m) not in copies:
-            copies[id(m)] = copy.copy(m)
-            copies[id(m)].opt.disableflags |= int(mujoco.mjtDisableBit.mjDSBL_ACTUATION)
-    return [copies[id(m)] for m in models]
-
-
-def _state_columns(model: mujoco.MjModel, spec: int,
-                   within: int = int(mujoco.mjtState.mjSTATE_INTEGRATION)) -> np.ndarray:
-    """Columns of the ``spec`` components inside a ``within`` state vector (components sit in bit order)."""
-    cols, at = [], 0
-    for bit in (1 << k for k in range(within.bit_length())):
-        if within & bit:
-            n = mujoco.mj_stateSize(model, bit)
-            if spec & bit:
-                cols.extend(range(at, at + n))
-            at += n
-    return np.asarray(cols, dtype=np.intp)
-
-
-def _release_freed_memory(libc=ctypes.CDLL(None) if sys.platform.startswith("linux") else None) -> None:
-    """Hand back to the OS what a freed fleet held (~0.15 MB of MjData per system). glibc keeps it
-    in a heap the next fleet's allocations do not reuse: a process that builds test fleets one
-    after another (an evaluation of 100 training snapshots) grew ~150 MB per 1000-walker fleet."""
-    trim = getattr(libc, "malloc_trim", None)
-    if trim is not None:
-        trim(0)
-
-
-class _FastBackend:
-    """All probed systems in one persistent ``mujoco.batch.Batch``; task computed in batch.
-
-    Each slot keeps its own ``MjData``, as each dm_control ``Environment`` does, and a step ends by
-    computing the position/velocity stages at the state reached (``stage=mjSTAGE_VEL``): what
-    dm_control's step does after its substeps, and what the next step starts from, so the sensors
-    read at the reached state cost no extra pass.
-    """
-
-    def __init__(self, body: Body, layout: Layout, models, frame_skip: int, num_probe: int, nthread: int):
-        _release_freed_memory()  # what fleets freed before this one held
-        self.body, self.layout, self.models, self.frame_skip, self.nthread = body, layout, models, frame_skip, nthread
-        self.models_reset = _models_without_actuation(models)
-        self.batch = Batch(models[0], nsim=num_probe, nthread=nthread, persistent=True)
-        self.slot_models = [models[0]] * num_probe
-        self.batch.set_models(self.slot_models)
-        self.full = _state_columns(models[0], FULLPHYSICS)  # the batch's state rows hold every integration component
-        self.ctrl, self.sensordata = self.batch.bind("ctrl"), self.batch.bind("sensordata")
-        self.frozen = np.zeros(num_probe, dtype=bool)
-        self.last = np.zeros((num_probe, layout.nstate))  # the FULLPHYSICS state and readings last observed
-        self.last_sensordata = np.zeros((num_probe, models[0].nsensordata))
-
-    def _readout(self, state, sensordata):
-        r = Readout(self.layout, state, sensordata)
-        return self.body.observation(r), self.body.reward(r)
-
-    def reset(self, systems: np.ndarray, slots: np.ndarray, states: np.ndarray) -> np.ndarray:
-        b, ids = self.batch, slots.astype(np.int32)
-        resetting = self.slot_models.copy()
-        for s, i in zip(slots.tolist(), systems.tolist()):
-            resetting[s], self.slot_models[s] = self.models_reset[i], self.models[i]
-        b.set_models(resetting)
-        b.reset(ids, stage=mujoco.mjtStage.mjSTAGE_NONE)
-        states = states.copy()
-        states[:, self.layout.time] += _CLOCK_OFFSET
-        b.state[np.ix_(ids, self.full)] = states
-        failed = self._forward(ids)  # dm_control's after-reset mj_forward: the readings at reset
-        sensordata = self.sensordata[ids]
-        b.set_models(self.slot_models)
-        failed |= self._forward(ids, stage=mujoco.mjtStage.mjSTAGE_VEL)  # where the next step starts from
-        # a system MuJoCo cannot even start (its first forward raises) is frozen at its initial state,
-        # with no readings, and goes unstable at its first step
-        bad = np.isin(ids, sorted(failed))
-        sensordata[bad] = 0.0
-        self.last[slots], self.last_sensordata[slots], self.frozen[slots] = states, sensordata, bad
-        obs, _ = self._readout(states, sensordata)
-        return obs
-
-    def _forward(self, ids: np.ndarray, **kw) -> set:
-        """``Batch.forward`` on the slots ``ids``; returns the slots MuJoCo raised on (the others are done)."""
-        try:
-            self.batch.forward(ids, **kw)
-        except SimulationError as e:
-            return set(np.asarray(e.ids).tolist())
-        return set()
-
-    def step(self, action: np.ndarray):
-        b = self.batch
-        self.ctrl[:] = action
-        bad = self.frozen.copy()
-        ids = None if not bad.any() else np.flatnonzero(~bad).astype(np.int32)
-        try:
-            b.step(ids, nstep=self.frame_skip, stage=mujoco.mjtStage.mjSTAGE_VEL)
-        except SimulationError as e:  # those kept their state; treat them as diverged
-            bad[e.ids] = True
-        state, sensordata = b.state[:, self.full], self.sensordata.copy()
-        t = self.layout.time.start
-        bad |= ((state[:, t] < self.last[:, t])  # MuJoCo reset a diverged system
-                | ~np.isfinite(state).all(1) | ~np.isfinite(sensordata).all(1))
-        if bad.any():
-            state[bad], sensordata[bad] = self.last[bad], self.last_sensordata[bad]
-        obs, reward = self._readout(state, sensordata)
-        wrong = ~np.isfinite(obs).all(1) | ~np.isfinite(reward)
-        if wrong.any():  # a finite state the task still cannot read: freeze it too
-            bad |= wrong
-            state[bad], sensordata[bad] = self.last[bad], self.last_sensordata[bad]
-            obs, reward = self._readout(state, sensordata)
-        self.last, self.last_sensordata, self.frozen = state, sensordata, bad
-        return obs, reward, bad.copy()
-
-    def physics_state(self) -> np.ndarray:
-        state = self.last.copy()
-        state[:, self.layout.time] -= _CLOCK_OFFSET
-        return state
-
-
-# ---------------------------------------------------------------------------- reference backend
-def _dm_classes():
-    """dm_control classes of the reference backend (imported lazily: only it needs them)."""
-    from dm_control.rl import control
-    from dm_control.suite import base
-
-    class ReplayTask(base.Task):
-        """The suite task, started from a state the fleet chose and frozen if it diverges."""
-
-        def __init__(self, task):
-            super().__init__(random=0)
-            self.task, self.initial_state, self.unstable, self._saved = task, None, False, None
-
-        def initialize_episode(self, physics):
-            if self.initial_state is not None:
-                physics.set_state(self.initial_state, sig=FULLPHYSICS)
-            self.unstable = False
-            super().initialize_episode(physics)
-
-        def before_step(self, action, physics):
-            self._saved = (physics.get_state(sig=FULLPHYSICS), physics.data.sensordata.copy(),
-                           physics.data.warning.number.copy())
-            self.task.before_step(action, physics)
-
-        def after_step(self, physics):  # also called by base.Task.initialize_episode, with nothing saved
-            saved, self._saved = self._saved, None
-            if saved is not None and (self.unstable or (physics.data.warning.number > saved[2]).any()
-                                      or physics.data.time < saved[0][0]  # MuJoCo reset it
-                                      or not np.isfinite(physics.get_state(sig=FULLPHYSICS)).all()):
-                self.unstable = True
-                physics.set_state(saved[0], sig=FULLPHYSICS)
-                physics.forward()
-                physics.data.sensordata[:] = saved[1]  # the readings as they were last observed
-            self.task.after_step(physics)
-
-        def get_observation(self, physics):
-            return self.task.get_observation(physics)
-
-        def get_reward(self, physics):
-            return self.task.get_reward(physics)
-
-    class FleetEnvironment(control.Environment):
-        """A control.Environment whose physics warnings flag the system instead of raising."""
-
-        def step(self, action):
-            with self.physics.suppress_physics_errors():
-                return super().step(action)
-
-    return ReplayTask, FleetEnvironment
-
-
-class _ReferenceBackend:
-    """One dm_control environment per system, the canonical TorchRL path: DMControlWrapper in a SerialEnv."""
-
-    def __init__(self, body: Body, layout: Layout, models, frame_skip: int, num_probe: int):
-        from dm_control.mujoco import wrapper
-        from dm_control.rl.control import FLAT_OBSERVATION_KEY
-        from torchrl.envs import DMControlWrapper, SerialEnv
-
-        ReplayTask, FleetEnvironment = _dm_classes()
-        copies = {}  # per distinct model: dm_control flips its disable flags while resetting
-        self.tasks, self.dm_envs, makers = [], [], []
-        for m in models:
-            physics = body.dm_physics.from_model(wrapper.MjModel(copies.setdefault(id(m), copy.copy(m))))
-            task = ReplayTask(body.dm_task(random=0))
-            env = FleetEnvironment(physics, task, n_sub_steps=frame_skip, flat_observation=True)
-            self.tasks.append(task)
-            self.dm_envs.append(env)
-            makers.append(functools.partial(DMControlWrapper, env))
-        self.n, self.nu, self.obs_key = len(models), models[0].nu, FLAT_OBSERVATION_KEY
-        self.env = SerialEnv(self.n, makers)
-        self.slot_systems = np.arange(num_probe)
-
-    def reset(self, systems: np.ndarray, slots: np.ndarray, states: np.ndarray) -> np.ndarray:
-        for i, state in zip(systems.tolist(), states):
-            self.tasks[i].initial_state = state
-        self.slot_systems[slots] = systems
-        # Rows are picked in numpy: torch's 2-d indexing is ~1000x slower on a busy 2-core machine.
-        mask = np.zeros((self.n, 1), dtype=bool)
-        mask[systems] = True
-        out = self.env.reset(TensorDict({"_reset": torch.from_numpy(mask)}, batch_size=[self.n]))
-        return out[self.obs_key].numpy()[systems]
-
-    def step(self, action: np.ndarray):
-        rows = self.slot_systems
-        full = np.zeros((self.n, self.nu))
-        full[rows] = action
-        stepping = np.zeros(self.n, dtype=bool)
-        stepping[rows] = True
-        # "_step": SerialEnv's partial step, only the probed systems advance
-        td = TensorDict({keys.ACTION: torch.from_numpy(full), "_step": torch.from_numpy(stepping)}, batch_size=[self.n])
-        out = self.env.step(td)[keys.NEXT]
-        unstable = np.array([self.tasks[i].unstable for i in rows.tolist()])
-        return out[self.obs_key].numpy()[rows], out[keys.REWARD].numpy()[rows, 0], unstable
-
-    def physics_state(self) -> np.ndarray:
-        return np.stack([self.dm_envs[i].physics.get_state(sig=FULLPHYSICS) for i in self.slot_systems.tolist()])
-
-
 # ---------------------------------------------------------------------------- factory
 def make_fleet(body: Body, num_systems: int = 1000, anomaly_ratio: float = 0.1, defect=None, *, seed: int = 0,
                **fleet_kwargs) -> FleetEnv:
     """A fleet of ``num_systems`` bodies, ``round(num_systems * anomaly_ratio)`` (half up) of them defective.
 
-    The defective ones sit at seeded random positions (``intersad.anomalies.choose_anomalous``).
+    The defective ones sit at seeded random positions (``intersad.systems_env.choose_anomalous``).
     ``defect`` is a ``Defect``, an edit, a list of edits, or a config's list of mappings
     ``{kind, field, names, value | add | scale}`` or mapping ``{name, mass, edits}``
-    (``intersad.spec_edits.defect_from_config``); it is compiled on the body here even when no system
+    (``intersad.defect_edits.defect_from_config``); it is compiled on the body here even when no system
     carries it, so a bad one fails before anything trains. It is also what ``tolerance`` spreads.
     ``fleet_kwargs``: ``FleetEnv``'s settings (``num_probe``, ``horizon``, ``obs_noise``, ``mass``...).
     """
-    body = _as_body(body)
+    body = as_body(body)
     defect = as_defect(defect)
     defective = choose_anomalous(num_systems, anomaly_ratio, seed)
     if defective.any() and defect is None:

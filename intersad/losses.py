@@ -82,7 +82,7 @@ class SENLoss(LossModule):
     Output: ``keys.LOSS_SEN`` (differentiable scalar) and ``"embedding_spread"`` =
     ``mean_i ||u_i - u_c||_2^2`` (detached, the same quantity whatever the form, for logging).
 
-    A batch with more leading dims (``[K, B, T]``: a population's members, ``intersad.population``)
+    A batch with more leading dims (``[K, B, T]``: a population's members, ``intersad.stacking``)
     gives one loss per leading index, each over its own B systems.
 
     ``embedder`` is any module reading the action and writing ``embedding_key``: the encoder
@@ -97,7 +97,7 @@ class SENLoss(LossModule):
     embedder: TensorDictModule
     embedder_params: TensorDictParams
     target_embedder_params: TensorDictParams
-    member_batched = True  # intersad.population: the systems are dim -2 of the batch, members lead
+    member_batched = True  # intersad.stacking: the systems are dim -2 of the batch, members lead
 
     def __init__(self, policy, embedder, *, form: str = "variance", embedding_key=keys.EMBEDDING,
                  action_key=keys.ACTION, relative_eps: float = 1e-2, relative_floor: float = 0.0):
@@ -165,7 +165,7 @@ class _EncoderDecoderLoss(LossModule):
 
     prediction_key = None
     loss_key = None
-    member_batched = True  # intersad.population
+    member_batched = True  # intersad.stacking
 
     def __init__(self, encoder, decoder, target_keys):
         super().__init__()
@@ -195,7 +195,7 @@ class _EncoderDecoderLoss(LossModule):
         _check_present(tensordict, self.in_keys, type(self).__name__)
         td = tensordict.select(*self.in_keys)
         # the error inside the encoder's parameters: a normalised error reads its normaliser's scale, which
-        # in a population's copy (intersad.population) is there only while they are in place
+        # in a population's copy (intersad.stacking) is there only while they are in place
         with self.encoder_params.to_module(self.encoder, preserve_module_state=False):
             td = self.encoder(td)
             with self.decoder_params.to_module(self.decoder, preserve_module_state=False):

@@ -61,7 +61,7 @@ class SearchSchedule:
     finalists: int = 8
 
     def __post_init__(self):
-        # the recipes' config rules of search.* are these (intersad.config.search_schedule): messages
+        # the recipes' config rules of search.* are these (intersad.config.schedule_check): messages
         # name the key as typed on the command line
         rules = {name: integer(min=0 if name in ("generations", "finalists") else 1)
                  for name in ("initial", "generations", "population", "elites", "finalists")}
@@ -128,22 +128,8 @@ def search_probe(
     settings = {"initial": schedule.initial, "population": schedule.population, "elites": schedule.elites,
                 "mutation_std": float(schedule.mutation_std), "seed": int(seed)}
     if path is not None and path.exists():
-        state = load_data(path, "delete it to search again")
-        if not isinstance(state, dict) or "candidates" not in state:
-            raise ConfigError(f"{path}: not a search checkpoint; delete it to search again")
-        if signature is not None and state.get("signature") != signature:
-            raise ConfigError(f"{path}: a search checkpoint of another run (run signature {state.get('signature')}, "
-                              f"this run's {signature}): it was copied in from elsewhere; delete it to search again")
-        if tuple(state["candidates"].shape[1:]) != shape:
-            raise ConfigError(f"search checkpoint {path} holds probes of shape {tuple(state['candidates'].shape[1:])}, "
-                             f"this run searches {shape}")
-        changed = {k: (v, settings[k]) for k, v in state.get("settings", {}).items() if v != settings[k]}
-        if changed:
-            raise ConfigError(f"search checkpoint {path} was written with other settings "
-                             f"{', '.join(f'search.{k}={a} (now {b})' for k, (a, b) in changed.items())}: "
-                             f"resume with those, or start in a new run directory")
-        candidates, scores, generation = state["candidates"], state["scores"], int(state["generation"])
-        generator.set_state(state["rng"])
+        candidates, scores, generation, rng = _resumed(path, shape, settings, signature)
+        generator.set_state(rng)
         rewind(logger, name, generation)  # what a killed run logged past its checkpoint
 
     def save():
@@ -168,17 +154,30 @@ def search_probe(
             _log(logger, name, scores, generation)  # before the save: a resume rewinds the log to it
             save()
         while generation < schedule.generations:
-            elites = candidates[scores.argsort(descending=True, stable=True)[: schedule.elites]]
-            parents = elites[torch.arange(schedule.population) % schedule.elites]
-            step = schedule.mutation_std * torch.randn(schedule.population, *shape, generator=generator)
-            new = (parents + step).clamp(-1.0, 1.0)
+            new = _children(candidates, scores, schedule, generator)
             candidates, scores = torch.cat([candidates, new]), torch.cat([scores, score_all(new)])
             generation += 1
             _log(logger, name, scores, generation)
             save()
     finally:
         bar.close()
+    return _result(objective, candidates, scores, generation, schedule, validators, progress, name, pool, position)
 
+
+def _children(candidates: torch.Tensor, scores: torch.Tensor, schedule: SearchSchedule,
+              generator: torch.Generator) -> torch.Tensor:
+    """A generation: ``schedule.population`` mutants of the elites (the best ``schedule.elites`` so far,
+    each parent in turn), Gaussian steps of ``schedule.mutation_std``, clamped to the action bounds."""
+    elites = candidates[scores.argsort(descending=True, stable=True)[: schedule.elites]]
+    parents = elites[torch.arange(schedule.population) % schedule.elites]
+    step = schedule.mutation_std * torch.randn(schedule.population, *candidates.shape[1:], generator=generator)
+    return (parents + step).clamp(-1.0, 1.0)
+
+
+def _result(objective, candidates, scores, generation, schedule: SearchSchedule, validators, progress: bool,
+            name: str, pool: ScorePool, position: int | None) -> SearchResult:
+    """The search's outcome after ``generation`` generations: its best probe and RS-selected's (among
+    finalists re-scored on the validators, if any), the history of best scores, the detector chosen."""
     # a checkpoint of a longer search answers for the generations asked here
     generation = min(generation, schedule.generations)
     n = schedule.initial + generation * schedule.population
@@ -193,6 +192,26 @@ def search_probe(
     detector = objective.best_detector(probe)[0] if hasattr(objective, "best_detector") else None
     return SearchResult(probe, float(scores[best]), OpenLoopSequence(candidates[rs_best]), float(scores[rs_best]),
                         history, detector)
+
+
+def _resumed(path: Path, shape: tuple, settings: dict, signature: str | None):
+    """A search checkpoint's ``(candidates, scores, generation, rng state)``, refused if it is not one,
+    is another run's, or was written for other probes or settings."""
+    state = load_data(path, "delete it to search again")
+    if not isinstance(state, dict) or "candidates" not in state:
+        raise ConfigError(f"{path}: not a search checkpoint; delete it to search again")
+    if signature is not None and state.get("signature") != signature:
+        raise ConfigError(f"{path}: a search checkpoint of another run (run signature {state.get('signature')}, "
+                          f"this run's {signature}): it was copied in from elsewhere; delete it to search again")
+    if tuple(state["candidates"].shape[1:]) != shape:
+        raise ConfigError(f"search checkpoint {path} holds probes of shape {tuple(state['candidates'].shape[1:])}, "
+                         f"this run searches {shape}")
+    changed = {k: (v, settings[k]) for k, v in state.get("settings", {}).items() if v != settings[k]}
+    if changed:
+        raise ConfigError(f"search checkpoint {path} was written with other settings "
+                         f"{', '.join(f'search.{k}={a} (now {b})' for k, (a, b) in changed.items())}: "
+                         f"resume with those, or start in a new run directory")
+    return state["candidates"], state["scores"], int(state["generation"]), state["rng"]
 
 
 def _validate(candidates, scores, schedule: SearchSchedule, validators, progress: bool, name: str,

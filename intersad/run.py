@@ -60,23 +60,14 @@ def variants(method: str, ablations=("sen", "erm"), full_name: str | None = None
     ]
 
 
-# Config keys that cannot change what a method trains, so a resume may change them: where the run
-# lives and what it prints, which methods run, and the test protocol. (`seed` and `train.seeds`
-# pick training seeds, and each seed's checkpoints live apart; `train.population` only changes float
-# rounding, and a seed started alone resumes alone; a candidate trains the same whatever
-# `train.candidates` is, and the choice among them is made again on every run.) Any other difference
-# is refused.
-RESUME_FREE = ("seed", "train.seeds", "train.population", "run_dir", "progress", "torch_threads", "logger",
-               "train.candidates", "train.snapshot_every",
-               "train.checkpoint_every", "train.log_every", "baselines.ddpg_checkpoint_every",
-               "test.num_systems", "test.anomaly_ratio", "test.repeats", "test.seed", "test.defects", "test.detector",
-               "baselines.random", "baselines.paper_loop", "baselines.ddpg", "baselines.ablations", "baselines.rra",
-               "baselines.rra_rounds", "baselines.search", "test.obs_noise", "test.embedding", "baselines.detectors",
-               "baselines.ddpg_detector", "diagnosis",
-               # the search's final pick is recomputed from its checkpointed candidates on every run
-               "search.finalists", "proxy.validation",
-               "workers", "ray",  # where the search's candidates are scored, not what they score
-               "env.nthread")  # the fast backend's threads: the same trajectories on any number
+# Config keys of every recipe that cannot change what a method trains, so a resume may change them:
+# where the run lives and what it prints, which baselines run, and the test protocol (`seed` and
+# `train.seeds` pick training seeds, and each seed's checkpoints live apart). A recipe adds its own
+# (``Run(resume_free=...)``); any other difference is refused.
+RESUME_FREE = ("seed", "train.seeds", "run_dir", "progress", "torch_threads", "logger",
+               "train.snapshot_every", "train.checkpoint_every", "train.log_every",
+               "test.num_systems", "test.anomaly_ratio", "test.repeats", "test.seed", "test.detector",
+               "baselines.random", "baselines.ablations", "baselines.detectors")
 # (`env.defect` too, where no training fleet carries it: `training_view`.)
 
 
@@ -164,14 +155,16 @@ class Run:
             system kind, ``logger`` and ``train``).
         kind: the system kind checkpoints are tied to (``"cheetah"``, ``"virtualtaobao"``...).
         exp_name: the experiment's name for the logger.
+        resume_free: the recipe's own keys a resume may change, beside ``RESUME_FREE``.
     """
 
-    def __init__(self, cfg: DictConfig, kind: str, exp_name: str):
+    def __init__(self, cfg: DictConfig, kind: str, exp_name: str, resume_free: tuple[str, ...] = ()):
         self.cfg = cfg
         self.kind = kind
         self.dir = Path(cfg.run_dir)
         self.config = OmegaConf.to_container(cfg, resolve=True)
-        self.signature = run_signature(self.config)
+        self.free = RESUME_FREE + tuple(resume_free)
+        self.signature = run_signature(self.config, self.free)
         self.dir.mkdir(parents=True, exist_ok=True)
         self._lock = lock_run_dir(self.dir)  # held until this process ends
         self._check_resume()
@@ -199,7 +192,8 @@ class Run:
         """Refuse to resume methods trained under other settings (``RESUME_FREE`` and, where no training
         fleet reads it, ``env.defect`` aside: ``training_view``), listing each."""
         for path in sorted((self.dir / "checkpoints").glob("**/config.json")):
-            changes = config_changes(training_view(json.loads(path.read_text())), training_view(self.config))
+            changes = config_changes(training_view(json.loads(path.read_text())), training_view(self.config),
+                                     self.free)
             if changes:
                 method = path.parent.relative_to(self.dir / "checkpoints")
                 raise ConfigError(f"run_dir={self.dir}: {method} was trained with other settings ("

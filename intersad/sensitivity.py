@@ -1,6 +1,6 @@
-"""Label-free measures of how revealing a probe is: the detectability of random perturbations of
-the nominal body (``SensitivityProxy``, InterSAD-T), and the signal-to-noise of a sensor's reading
-over a normal fleet (``SignalToNoise``, InterSAD-R on robot fleets).
+"""Label-free measures of how revealing a probe is of a body's defects: the detectability of random
+perturbations of the nominal body (``SensitivityProxy``, InterSAD-T) and of each single part
+(``PartSensitivity``). (A sensor's signal-to-noise, InterSAD-R's: ``intersad.signal_to_noise``.)
 
 SEN neutralises how normal systems differ (initial states, noise); nothing in it keeps the probe
 sensitive to how a *body* differs, and a probe that makes every system respond alike, defective or
@@ -10,8 +10,7 @@ which a share carries generic random perturbations of every physical parameter (
 geom densities, actuator gears, joint dampings), probe it, and ask how well a detector finds the
 perturbed ones (ROC-AUC). Those perturbations are drawn here, from the nominal spec alone.
 
-Neither reads a test fleet: the proxy's only labels are the perturbations it drew itself, and the
-signal-to-noise needs none.
+Neither reads a test fleet: their only labels are the perturbations they drew themselves.
 """
 
 from __future__ import annotations
@@ -22,12 +21,13 @@ import mujoco
 import numpy as np
 from scipy.stats import norm
 
+from intersad.body_contract import as_body
+from intersad.defect_edits import Defect, SpecEdit
 from intersad.detectors import as_detector, fit_scores, seeded
 from intersad.evaluation import probe
 from intersad.features import features
-from intersad.fleet import FleetEnv, _as_body
+from intersad.fleet import FleetEnv
 from intersad.metrics import roc_auc
-from intersad.spec_edits import Defect, SpecEdit
 
 KINDS = ("radius", "density", "gear", "damping")  # the perturbation kinds, in the order they are drawn
 
@@ -144,7 +144,7 @@ class SensitivityProxy:
             raise ValueError(f"SensitivityProxy: surrogates {unknown} stand in for no detector of {sorted(detectors)}")
         # seeded once: a fit draws from its random_state afresh, so every call fits alike
         fitted = {name: seeded(surrogates.get(name, d), seed) for name, d in detectors.items()}
-        body = _as_body(body)
+        body = as_body(body)
         targets = _targets(body.spec())
         kinds = [k for k in KINDS if getattr(ranges, k) and targets[k][2]]
         if not kinds:
@@ -205,7 +205,7 @@ def body_parts(body) -> dict[str, SpecEdit]:
     every actuator's gear, every damped joint's damping, every hinge or slide joint's stiffness (of the
     damped joints), every geom's density (of those with no explicit mass, the world's left out) and
     every capsule's radius."""
-    spec = _as_body(body).spec()
+    spec = as_body(body).spec()
     capsule = int(mujoco.mjtGeom.mjGEOM_CAPSULE)
     parts = {f"gear/{a.name}": SpecEdit("actuator", "gear", (a.name,), scale=PART_STEPS["gear"])
              for a in spec.actuators if a.name}
@@ -265,7 +265,7 @@ class PartSensitivity:
         if not 0 < tail <= 1:
             raise ValueError(f"PartSensitivity: tail={tail} must be a share in (0, 1]")
         self.tail = float(tail)
-        body = _as_body(body)
+        body = as_body(body)
         self.parts = dict(body_parts(body) if parts is None else parts)
         if not self.parts:
             raise NoElement(f"PartSensitivity: body {body.name!r} has no part to change")
@@ -312,43 +312,3 @@ _Z70 = float(norm.ppf(0.7))  # a defect random probing reveals at .7 sits .52 si
 
 def _rebuild_parts(arguments: dict) -> PartSensitivity:
     return PartSensitivity(**arguments)
-
-
-class SignalToNoise:
-    """How revealing a probe is of a miscalibrated sensor, label-free: over a fleet of
-    normal systems, each step's squared typical response over its squared spread, averaged over
-    the steps.
-
-    A sensor that reports ``scale x`` the truth moves every system's response by ``(scale - 1)``
-    times its typical value, a biased one by its bias: either stands out where the response is
-    large and the normal systems agree on it. This is SEN's relative form
-    (``intersad.losses.SENLoss``, ``var / mean^2``) turned over: its average would be ruled by the
-    steps no probe moves (a robot at rest in its first steps reports ~0 reward), this one by the
-    steps where the probe reveals most. Both statistics are robust, because a search exploits
-    whatever they miss:
-
-    - typical response: the median. A step that most systems report as 0 counts for nothing,
-      however much a few others report (their mean would credit it);
-    - spread: the larger of the interquartile range's and the central 99%'s Gaussian-equivalent
-      standard deviation (both equal the std of a normal distribution). Detectors are misled by
-      normal systems in the tails, so a probe that puts some there pays for it.
-
-    Args:
-        fleet: normal systems only (a training fleet); one probe runs over its slots (all of them,
-            by default).
-        feature: the response kind (``intersad.features``; InterSAD-R: ``"reward"``).
-        seed: the fleet's initial states and noise, the same for every probe scored.
-    """
-
-    def __init__(self, fleet, *, feature: str = "reward", seed: int = 0):
-        if fleet.batch_size[0] < 2:
-            raise ValueError(f"SignalToNoise needs a fleet probing at least 2 systems, got {fleet.batch_size[0]}")
-        self.fleet, self.feature, self.seed = fleet, feature, seed
-
-    def __call__(self, policy) -> float:
-        self.fleet.set_seed(self.seed)
-        x = np.asarray(features(probe(self.fleet, policy), kind=self.feature), dtype=np.float64)
-        low, q1, median, q3, high = np.quantile(x, [0.005, 0.25, 0.5, 0.75, 0.995], axis=0)
-        spread = np.maximum((q3 - q1) / 1.349, (high - low) / 5.152)
-        tiny = 1e-12 * max(float(np.abs(x).max()), 1.0) ** 2  # a step all report alike: large, finite
-        return float(np.mean(median ** 2 / (spread ** 2 + tiny)))

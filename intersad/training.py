@@ -31,7 +31,8 @@ from tqdm import tqdm
 from intersad import keys
 from intersad.checkpoint import Checkpointer, atomic_save, replay_dump_dir
 from intersad.config import ConfigError, integer, number, shown
-from intersad.population import PopulationFleet, StackedModules, StackedPolicy
+from intersad.population import PopulationFleet
+from intersad.stacking import SingleModules, StackedModules, StackedPolicy
 from intersad.tracking import rewind
 
 
@@ -66,7 +67,7 @@ class TrainSchedule:
     snapshot_every: int = 0
 
     def __post_init__(self):
-        # the recipes' config rules of these train.* keys (intersad.config.train_schedule): messages
+        # the recipes' config rules of these train.* keys (intersad.config.schedule_check): messages
         # name the key as typed on the command line
         rules = {**{name: integer(min=0) for name in ("iterations", "warmup", "checkpoint_every", "log_every",
                                                      "select_every", "snapshot_every")},
@@ -148,34 +149,6 @@ def train(
     return train_population([member], schedule=schedule, logger=logger, progress=progress)[0]
 
 
-class _Solo:
-    """One member's own modules, called as they are (the interface of ``StackedModules``)."""
-
-    def __init__(self, member: Member):
-        self.modules = {**member.modules, "sen_loss": member.sen_loss}
-
-    def parameters(self, name):
-        return list(self.modules[name].parameters())
-
-    def call(self, name, td):
-        return self.modules[name](td)
-
-    def clip_grad_norm_(self, params, max_norm):
-        return torch.nn.utils.clip_grad_norm_(params, max_norm)
-
-    def write_back(self):
-        pass
-
-    def pull(self):
-        pass
-
-    def optimizer_state(self, optimizer, k):
-        return optimizer.state_dict()
-
-    def load_optimizer_states(self, optimizer, states):
-        optimizer.load_state_dict(states[0])
-
-
 class _MemberOptimizer:
     """Member k's view of a (possibly stacked) optimizer, for its checkpoint."""
 
@@ -228,18 +201,13 @@ class _Loop:
     """``train_population``'s state and its parts: set up, resume, one iteration, select, save."""
 
     def __init__(self, members, schedule, checkpointer, logger, progress, nthread, update_threads):
-        K = self.K = len(members)
         self.members, self.schedule, self.logger, self.progress = members, schedule, logger, progress
-        self.update_threads = update_threads if K > 1 else None
+        self.K = len(members)
         self.sen, self.replay = members[0].sen_loss is not None, members[0].buffer is not None
-        if K == 1:
-            self.nets, self.env, self.policy = _Solo(members[0]), members[0].env, members[0].policy
-            self.checkpointer = members[0].checkpointer
-        else:
-            self.nets = StackedModules([{**m.modules, **({"sen_loss": m.sen_loss} if self.sen else {})}
-                                        for m in members])
-            self.env, self.policy = PopulationFleet([m.env for m in members], nthread=nthread), StackedPolicy(self.nets)
-            self.checkpointer = checkpointer
+        crew = _Alone if self.K == 1 else _Together
+        self.crew = crew(members, checkpointer, nthread, update_threads)
+        self.nets, self.env, self.policy = self.crew.nets, self.crew.env, self.crew.policy
+        self.checkpointer, self.update_threads = self.crew.checkpointer, self.crew.update_threads
         # fused: one kernel per step instead of a few per parameter (same update, ~3x cheaper on CPU)
         # each update's parameters: what its optimizer steps and its gradient clip bounds (SEN moves the policy only)
         self.params = {"model_loss": self.nets.parameters("model_loss"), "sen_loss": self.nets.parameters("policy")}
@@ -254,9 +222,6 @@ class _Loop:
         self.metrics: list[dict] = [{} for _ in members]
         self.warmup_sen = None  # the warm-up's last SEN forward (its metrics)
 
-    def member_batch(self, td, k):
-        return td if self.K == 1 else td[k]
-
     def run(self) -> list[dict]:
         start, saved = self.resume()
         for m in self.members:
@@ -264,8 +229,7 @@ class _Loop:
         remaining = self.schedule.iterations - start
         if remaining <= 0:
             self.keep_selected()  # a finished run: its choices into the modules of the criteria after the first
-            if self.K > 1:
-                _write_members(self.members, saved["members"], self.checkpointer)  # killed after the last save
+            self.crew.finished(saved)  # a population killed after its last save: the members' own files
             return [{} for _ in self.members]
         frames = self.env.batch_size.numel() * self.members[0].env.horizon
         # The collector steps the very policy object SEN updates (same process, same device), so no
@@ -276,9 +240,8 @@ class _Loop:
                               trust_policy=True, device=self.env.device, track_traj_ids=False,
                               auto_register_policy_transforms=False)  # policies here keep no state across steps
         if start:  # building the collector ran the policy once (exploration noise and all): back to the checkpoint's
-            torch.set_rng_state((saved if self.K == 1 else saved["members"][0])["torch_rng"])
-        label = self.members[0].name if self.K == 1 else f"{self.members[0].name} x{self.K}"
-        bar = tqdm(total=self.schedule.iterations, initial=start, desc=label, disable=not self.progress,
+            torch.set_rng_state(self.crew.member_states(saved)[0]["torch_rng"])
+        bar = tqdm(total=self.schedule.iterations, initial=start, desc=self.crew.label, disable=not self.progress,
                    dynamic_ncols=True)
         try:
             collected = iter(collector)
@@ -314,7 +277,7 @@ class _Loop:
         if not resuming:
             return 0, None
         saved = self.checkpointer.load()
-        states = [saved] if self.K == 1 else saved["members"]
+        states = self.crew.member_states(saved)
         for m, state in zip(self.members, states):
             m.checkpointer.apply(state, modules=m.modules, optimizers={}, env=m.env, buffer=m.buffer)
         self.nets.pull()
@@ -334,21 +297,20 @@ class _Loop:
 
     def iterate(self, iteration: int, collected) -> None:
         """One iteration: collect a probe of every system, update the encoder-decoder, then SEN."""
-        members, K = self.members, self.K
+        members, K, crew = self.members, self.K, self.crew
         with timeit("collect"):
             batch = next(collected)
         batch = batch.exclude(keys.SYSTEM, (keys.NEXT, keys.SYSTEM))  # labels stay out of every loss and the buffer
         if iteration == 1:
             for k, m in enumerate(members):
                 if m.on_first_batch is not None:
-                    m.on_first_batch(self.member_batch(batch, k))
+                    m.on_first_batch(crew.member_batch(batch, k))
             self.nets.pull()  # what on_first_batch set in a member's modules (its normaliser)
         with timeit("model"):
             if self.replay:
                 for k, m in enumerate(members):
-                    m.buffer.extend(self.member_batch(batch, k).select(*self.stored))
-                samples = [m.buffer.sample() for m in members]
-                model_batch = samples[0] if K == 1 else torch.stack(samples)
+                    m.buffer.extend(crew.member_batch(batch, k).select(*self.stored))
+                model_batch = crew.join([m.buffer.sample() for m in members])
             else:
                 model_batch = batch
             model_td = self.update("model_loss", self.model_optim, model_batch)
@@ -434,12 +396,61 @@ class _Loop:
             optimizers={"model": _MemberOptimizer(self.nets, self.model_optim, k),
                         "policy": _MemberOptimizer(self.nets, self.policy_optim, k)},
             extra={"selection": self.best[k]}, replay_data=self.wraps) for k, m in enumerate(self.members)]
-        if self.K == 1:
-            atomic_save(snapshots[0], self.checkpointer.path)
-            return
+        self.crew.write(snapshots, last)
+
+
+class _Alone:
+    """How one member trains: on its own fleet, its own modules, into its own checkpoint."""
+
+    def __init__(self, members, checkpointer, nthread, update_threads):
+        m = members[0]
+        self.nets = SingleModules({**m.modules, "sen_loss": m.sen_loss})
+        self.env, self.policy, self.checkpointer, self.label = m.env, m.policy, m.checkpointer, m.name
+        self.update_threads = None  # torch's own setting: one member's small products gain nothing from more
+
+    def member_batch(self, td, k):
+        return td
+
+    def join(self, samples):
+        return samples[0]
+
+    def member_states(self, saved):
+        return [saved]
+
+    def write(self, snapshots, last):
+        atomic_save(snapshots[0], self.checkpointer.path)
+
+    def finished(self, saved):
+        """Nothing: the member's checkpoint is its own file."""
+
+
+class _Together:
+    """How K members train as one batch: one ``PopulationFleet``, their networks stacked, one
+    checkpoint of the whole population until the end, when each member's own file is written."""
+
+    def __init__(self, members, checkpointer, nthread, update_threads):
+        self.members, self.update_threads = members, update_threads
+        sen = members[0].sen_loss is not None
+        self.nets = StackedModules([{**m.modules, **({"sen_loss": m.sen_loss} if sen else {})} for m in members])
+        self.env, self.policy = PopulationFleet([m.env for m in members], nthread=nthread), StackedPolicy(self.nets)
+        self.checkpointer, self.label = checkpointer, f"{members[0].name} x{len(members)}"
+
+    def member_batch(self, td, k):
+        return td[k]
+
+    def join(self, samples):
+        return torch.stack(samples)
+
+    def member_states(self, saved):
+        return saved["members"]
+
+    def write(self, snapshots, last):
         atomic_save({**snapshots[0], "builds": {}, "state_dicts": {}, "members": snapshots}, self.checkpointer.path)
         if last:
             _write_members(self.members, snapshots, self.checkpointer)
+
+    def finished(self, saved):
+        _write_members(self.members, saved["members"], self.checkpointer)
 
 
 @contextmanager

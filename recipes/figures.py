@@ -22,7 +22,6 @@ the figure is drawn from the tasks complete. ``recipe=[...]`` passes overrides t
 
 import json
 import sys
-import time
 from pathlib import Path
 
 import hydra
@@ -30,6 +29,7 @@ import matplotlib
 import mujoco
 import torch
 from omegaconf import DictConfig, OmegaConf
+from torchrl import timeit
 
 from components import registry
 from intersad.checkpoint import load_checkpoint
@@ -261,14 +261,14 @@ def main(cfg: DictConfig) -> None:
     out = Path(cfg.run_dir)
     recipe = [f"body={cfg.body}", *COMMON, *cfg.recipe]
     tasks = [Task(name, RECIPE, (*recipe, *overrides), out / "tasks" / name) for name, overrides in tasks_of(cfg)]
-    start = time.time()
+    clock = timeit("figures").start()
     codes = run_sweep(tasks, address=cfg.ray.address, num_cpus=cfg.ray.num_cpus, progress=cfg.progress)
     done = {t.name: t.results() for t in tasks if t.done}
     points = points_of(cfg, done, tasks)
     reaches = plot(cfg, points, out / f"{cfg.figure}.png") if points else {}
     payload = {"figure": cfg.figure, "body": cfg.body, "points": points, "reaches_0.9": reaches,
                "tasks": {t.name: {"run_dir": str(t.run_dir), "complete": t.done} for t in tasks},
-               "wall_s_this_call": round(time.time() - start, 1), "config": OmegaConf.to_container(cfg, resolve=True)}
+               "wall_s_this_call": round(clock.elapsed(), 1), "config": OmegaConf.to_container(cfg, resolve=True)}
     (out / f"{cfg.figure}.json").write_text(json.dumps(payload, indent=2))
     print(f"{cfg.figure}: {len(points)} points from {len(done)}/{len(tasks)} tasks -> {out / (cfg.figure + '.png')}")
     missing = [t for t in tasks if not t.done]

@@ -33,10 +33,9 @@ from intersad.config import (
     numbers,
     one_line_errors,
     recipe_rules,
-    search_schedule,
+    schedule_check,
     subset,
     sweep_job,
-    train_schedule,
     validate,
 )
 
@@ -80,9 +79,15 @@ def system_sizes(cfg):  # one system's sizes, for memory_fits
     return import_module("components.registry").system_sizes(cfg.env)
 
 
-CHECKS = (enough_test_anomalies, batch_fits_fleet, env_part_known, search_schedule, train_schedule,
+CHECKS = (enough_test_anomalies, batch_fits_fleet, env_part_known,
+          schedule_check("search", "intersad.probe_search:SearchSchedule", whole=True),
+          schedule_check("train", "intersad.training:TrainSchedule", whole=False),
           deferred(lambda: memory_fits(system_sizes)))
 CONFIG = dict(config_path="config/intersad_r", config_name="config")
+# Keys a resume may change beside every recipe's (intersad.run.RESUME_FREE): the baselines trained
+# apart; and a candidate trains the same whatever `train.candidates` is, the choice among them made
+# again on every run.
+RESUME_FREE = ("train.candidates", "baselines.rra", "baselines.rra_rounds", "baselines.search")
 
 
 @checked_overrides(**CONFIG, rules=RULES)
@@ -93,78 +98,110 @@ def main(cfg: DictConfig) -> None:
     validate(cfg, RULES, CHECKS)
 
     # Imports after the config is checked: they take seconds (torch, torchrl, mujoco).
-    import torch
+    from intersad.evaluation import evaluate, tables
+    from intersad.run import Run
+    from intersad.signal_to_noise import SignalToNoise
+
+    run = Run(cfg, kind=cfg.env.name, exp_name=f"intersad_r-{cfg.env.name}", resume_free=RESUME_FREE)
+
+    # Fleets: users who fake clicks (a = share of faked items), or robots with a miscalibrated reward sensor.
+    try:  # the first fleet built: a missing model file is named before anything trains
+        probe_spec = train_fleet(cfg, cfg.seed)
+    except FileNotFoundError as e:
+        raise ConfigError(f"env.weights_dir={cfg.env.get('weights_dir')}: {e}") from e
+    action_dim = probe_spec.action_spec.shape[-1]
+
+    # How revealing a probe is of a miscalibrated reward, label-free: the reward's signal-to-noise
+    # over the whole normal training fleet (intersad/signal_to_noise.py); one normal fleet per seed,
+    # probed all at once, shared by the selection of every variant and the search.
+    @functools.cache
+    def signal_to_noise(seed):
+        normal = systems(cfg, cfg.train.num_systems, 0.0, cfg.anomaly.strengths[0], seed)
+        return SignalToNoise(normal, feature=cfg.test.feature, seed=seed)
+
+    # Training: InterSAD-R and its ablation, each seed's train.candidates, the one whose reward stands
+    # out most kept (label-free); then the baselines' probes.
+    methods, kept = trained_methods(cfg, run, probe_spec, signal_to_noise)
+    methods += baseline_methods(cfg, run, action_dim, signal_to_noise)
+
+    # Evaluation: one table per anomaly strength, every method on the same test fleets.
+    sections, runs = [], []
+    for strength in cfg.anomaly.strengths:
+        results = evaluate(methods, lambda seed: systems(cfg, cfg.test.num_systems, cfg.test.anomaly_ratio, strength,
+                                                         seed),
+                           repeats=cfg.test.repeats, seed=cfg.test.seed, progress=run.progress)
+        sections.append(({cfg.anomaly.name: strength}, results))
+        runs.append({cfg.anomaly.name: strength, **tables(results, methods)})
+
+    # Report: the table per strength, ROC curves and embeddings, the logger's.
+    run.report(sections, {"runs": runs, **({"candidates": kept} if kept else {})}, embed=["InterSAD-R"],
+               title=f"InterSAD-R on {cfg.env.name}: ROC-AUC / AP over {cfg.test.repeats} test fleets")
+
+
+# ------------------------------------------------------------------------------ the recipe's parts
+def systems(cfg, num, anomaly_ratio, strength, seed, num_probe=None):
+    from components import registry
+
+    return registry.make_systems(cfg.env, num_systems=num, anomaly_ratio=anomaly_ratio, strength=strength,
+                                 seed=seed, num_probe=num_probe)
+
+
+def train_fleet(cfg, seed):  # normal systems only: training never sees an anomaly
+    return systems(cfg, cfg.train.num_systems, 0.0, cfg.anomaly.strengths[0], seed, num_probe=cfg.train.batch_size)
+
+
+def models(cfg, probe_spec):
+    """Policy, encoder (reads (s, a)), decoder (predicts the reward sequence), SEN loss, and what probes
+    the training fleet (the policy, plus Gaussian exploration noise if asked: off at test)."""
     from tensordict.nn import TensorDictSequential
     from torchrl.modules import AdditiveGaussianModule
 
-    from components import registry
     from components.registry import build
-    from components.rra import RRA, env_pull
     from intersad import keys
-    from intersad.evaluation import Method, evaluate, random_probing, tables
-    from intersad.losses import RewardPredictionLoss, SENLoss
-    from intersad.replay import make_trajectory_buffer
-    from intersad.run import Run, candidate_seed, variants
-    from intersad.sensitivity import SignalToNoise
+    from intersad.losses import SENLoss
 
-    run = Run(cfg, kind=cfg.env.name, exp_name=f"intersad_r-{cfg.env.name}")
-    env_cfg = cfg.env
-
-    # Fleets: users who fake clicks (a = share of faked items), or robots with a miscalibrated reward sensor.
-    def systems(num, anomaly_ratio, strength, seed, num_probe=None):
-        return registry.make_systems(env_cfg, num_systems=num, anomaly_ratio=anomaly_ratio, strength=strength,
-                                     seed=seed, num_probe=num_probe)
-
-    def train_fleet(seed):  # normal systems only: training never sees an anomaly
-        return systems(cfg.train.num_systems, 0.0, cfg.anomaly.strengths[0], seed, num_probe=cfg.train.batch_size)
-
-    try:  # the first fleet built: a missing model file is named before anything trains
-        probe_spec = train_fleet(cfg.seed)
-    except FileNotFoundError as e:
-        raise ConfigError(f"env.weights_dir={env_cfg.get('weights_dir')}: {e}") from e
     obs_dim, action_dim = probe_spec.observation_spec[keys.OBS].shape[-1], probe_spec.action_spec.shape[-1]
-    T = env_cfg.horizon
+    sizes = dict(obs_dim=obs_dim, action_dim=action_dim, embed_dim=cfg.model.embed_dim, horizon=cfg.env.horizon)
+    pi = build("policy", cfg.policy, obs_dim=obs_dim, action_dim=action_dim)
+    enc = build("encoder", cfg.model.encoder, hidden=cfg.model.hidden, **sizes)
+    dec = build("decoder", cfg.model.decoder, target="reward", hidden=cfg.model.reward_hidden, **sizes)
+    if cfg.sen.target == "embedding":
+        sen = SENLoss(pi, enc, form=cfg.sen.form, relative_eps=cfg.sen.relative_eps,
+                      relative_floor=cfg.sen.relative_floor)
+    else:  # reward
+        sen = SENLoss(pi, TensorDictSequential(enc, dec), form=cfg.sen.form, embedding_key=keys.REWARD_PRED,
+                      relative_eps=cfg.sen.relative_eps, relative_floor=cfg.sen.relative_floor)
+    collect = pi
+    if cfg.train.explore_std > 0:
+        collect = TensorDictSequential(pi, AdditiveGaussianModule(
+            probe_spec.action_spec[0], sigma_init=1.0, sigma_end=1.0, std=cfg.train.explore_std, safe=True))
+    return pi, enc, dec, sen, collect
 
-    # How revealing a probe is of a miscalibrated reward, label-free: the reward's signal-to-noise
-    # over the whole normal training fleet (intersad/sensitivity.py).
-    @functools.cache  # one normal fleet per seed, shared by the selection of every variant and the search
-    def signal_to_noise(seed):
-        normal = systems(cfg.train.num_systems, 0.0, cfg.anomaly.strengths[0], seed)  # probed all at once
-        return SignalToNoise(normal, feature=cfg.test.feature, seed=seed)
 
-    # InterSAD-R and its ablation: the encoder reads (s, a), the decoder predicts the reward sequence.
-    sizes = dict(obs_dim=obs_dim, action_dim=action_dim, embed_dim=cfg.model.embed_dim, horizon=T)
+def trained_methods(cfg, run, probe_spec, signal_to_noise) -> tuple[list, list]:
+    """InterSAD-R and its ablation, each trained train.candidates times per seed (candidate c from torch
+    seed candidate_seed(seed, c); candidate 0: the seed itself); the candidate whose reward stands out
+    most is kept, label-free. Returns the methods and, where there was a choice, what was kept."""
+    import torch
 
-    def models():  # policy, encoder, decoder, SEN loss, and what probes the training fleet
-        pi = build("policy", cfg.policy, obs_dim=obs_dim, action_dim=action_dim)
-        enc = build("encoder", cfg.model.encoder, hidden=cfg.model.hidden, **sizes)
-        dec = build("decoder", cfg.model.decoder, target="reward", hidden=cfg.model.reward_hidden, **sizes)
-        if cfg.sen.target == "embedding":
-            sen = SENLoss(pi, enc, form=cfg.sen.form, relative_eps=cfg.sen.relative_eps,
-                          relative_floor=cfg.sen.relative_floor)
-        else:  # reward
-            sen = SENLoss(pi, TensorDictSequential(enc, dec), form=cfg.sen.form, embedding_key=keys.REWARD_PRED,
-                          relative_eps=cfg.sen.relative_eps, relative_floor=cfg.sen.relative_floor)
-        collect = pi  # pi, plus Gaussian exploration noise if asked (off at test: evaluation probes deterministically)
-        if cfg.train.explore_std > 0:
-            collect = TensorDictSequential(pi, AdditiveGaussianModule(
-                probe_spec.action_spec[0], sigma_init=1.0, sigma_end=1.0, std=cfg.train.explore_std, safe=True))
-        return pi, enc, dec, sen, collect
+    from components.registry import build
+    from intersad.evaluation import Method
+    from intersad.losses import RewardPredictionLoss
+    from intersad.replay import make_trajectory_buffer
+    from intersad.run import candidate_seed, variants
 
-    # Each is trained train.candidates times per seed (candidate c from torch seed candidate_seed(seed, c);
-    # candidate 0: the seed itself), and the candidate whose reward stands out most is kept, label-free.
     methods, kept = [], []
     for seed in run.seeds:
         trained = {}
         for candidate in range(cfg.train.candidates):
             torch.manual_seed(candidate_seed(seed, candidate))  # the models below: as a run of that seed alone
             for variant in variants("InterSAD-R", cfg.baselines.ablations):
-                pi, enc, dec, sen, collect = models()
+                pi, enc, dec, sen, collect = models(cfg, probe_spec)
                 run.train(
                     variant,
                     seed=seed,
                     candidate=candidate,
-                    env=train_fleet(seed),
+                    env=train_fleet(cfg, seed),
                     policy=collect,
                     model_loss=RewardPredictionLoss(enc, dec),
                     sen_loss=sen,
@@ -184,34 +221,33 @@ def main(cfg: DictConfig) -> None:
                 print(f"{name}, seed {seed}: candidates' signal-to-noise {[f'{x:.4g}' for x in scores]}; "
                       f"kept candidate {best}")
             methods.append(Method(name, pi, build("detector", cfg.test.detector), cfg.test.feature, seed=seed))
+    return methods, kept
 
-    # InterSAD-R (search): the open-loop probe of the best signal-to-noise, found by InterSAD-T's search.
-    # For robot fleets; an open-loop probe cannot read a user's profile (see the README).
+
+def baseline_methods(cfg, run, action_dim, signal_to_noise) -> list:
+    """InterSAD-R (search), on robot fleets: the open-loop probe of the best signal-to-noise, found by
+    InterSAD-T's search (an open-loop probe cannot read a user's profile: see the README); random
+    probing (RR-*, detectors on the reward sequence) and RRA."""
+    from components import registry
+    from components.registry import build
+    from components.rra import RRA, env_pull
+    from intersad.evaluation import Method, random_probing
+
+    methods, T = [], cfg.env.horizon
     if cfg.baselines.search:
         for seed in run.seeds:  # the search draws from a generator of its own, seeded by the seed
             found = run.search("InterSAD-R (search)", seed=seed, horizon=T, action_dim=action_dim,
                                objective=signal_to_noise(seed))
             methods.append(Method("InterSAD-R (search)", found.probe, build("detector", cfg.test.detector),
                                   cfg.test.feature, seed=seed))
-
-    # Methods: detectors score the reward sequence each probe returns.
     if cfg.baselines.random:
         methods += random_probing("RR", T, action_dim, "reward",
-                                  registry.detectors(cfg.baselines.detectors, name=registry.label))
+                                  registry.named_detectors(cfg.baselines.detectors, name=registry.label))
     if cfg.baselines.rra:
         rounds = cfg.baselines.rra_rounds
         methods.append(Method("RRA", None, scorer=lambda fleet, seed: RRA(max_rounds=rounds).fit(
             env_pull(fleet, seed=seed), fleet.num_systems).decision_scores_))
-
-    # Evaluation: one table per anomaly strength, every method on the same test fleets.
-    sections, runs = [], []
-    for strength in cfg.anomaly.strengths:
-        results = evaluate(methods, lambda seed: systems(cfg.test.num_systems, cfg.test.anomaly_ratio, strength, seed),
-                           repeats=cfg.test.repeats, seed=cfg.test.seed, progress=run.progress)
-        sections.append(({cfg.anomaly.name: strength}, results))
-        runs.append({cfg.anomaly.name: strength, **tables(results, methods)})
-    run.report(sections, {"runs": runs, **({"candidates": kept} if kept else {})}, embed=["InterSAD-R"],
-               title=f"InterSAD-R on {env_cfg.name}: ROC-AUC / AP over {cfg.test.repeats} test fleets")
+    return methods
 
 
 if __name__ == "__main__":

@@ -36,12 +36,11 @@ from intersad.config import (
     one_line_errors,
     optional,
     recipe_rules,
-    search_schedule,
+    schedule_check,
     shown,
     subset,
     sweep_job,
     text,
-    train_schedule,
     validate,
 )
 
@@ -153,9 +152,19 @@ def system_sizes(cfg):  # one system's sizes, for memory_fits
     return import_module("components.registry").system_sizes(cfg.env)
 
 
-CHECKS = (enough_test_anomalies, batch_fits_fleet, defect_given, search_schedule, train_schedule,
-          distinct_test_defects, deferred(lambda: memory_fits(system_sizes)))
+CHECKS = (enough_test_anomalies, batch_fits_fleet, defect_given, distinct_test_defects,
+          schedule_check("search", "intersad.probe_search:SearchSchedule", whole=True),
+          schedule_check("train", "intersad.training:TrainSchedule", whole=False),
+          deferred(lambda: memory_fits(system_sizes)))
 CONFIG = dict(config_path="config/intersad_t", config_name="config")
+# Keys a resume may change beside every recipe's (intersad.run.RESUME_FREE): the baselines trained
+# apart, the test protocol's own, where the search's candidates are scored (not what they score) and
+# the fast backend's threads (the same trajectories on any number). `train.population` only changes
+# float rounding, and a seed started alone resumes alone; the search's final pick (search.finalists,
+# proxy.validation) is recomputed from its checkpointed candidates on every run.
+RESUME_FREE = ("train.population", "baselines.paper_loop", "baselines.ddpg", "baselines.ddpg_checkpoint_every",
+               "baselines.ddpg_detector", "test.defects", "test.obs_noise", "test.embedding", "diagnosis",
+               "search.finalists", "proxy.validation", "workers", "ray", "env.nthread")
 
 
 @body_files  # body=path/to/robot.xml
@@ -167,53 +176,19 @@ def main(cfg: DictConfig) -> None:
     validate(cfg, RULES, CHECKS)
 
     # Imports after the config is checked: they take seconds (torch, torchrl, mujoco).
-    import torch
-
     from components import registry
-    from components.registry import build
-    from intersad.ddpg import train_ddpg
-    from intersad.diagnosis import Diagnosis, measure, summary, table, true_cause
-    from intersad.evaluation import Method, evaluate, random_probing, response_spread, tables
+    from intersad.evaluation import evaluate, tables
     from intersad.keys import OBS
-    from intersad.losses import ReconstructionLoss, SENLoss
-    from intersad.replay import make_trajectory_buffer
-    from intersad.run import Run, variants
+    from intersad.run import Run
     from intersad.workers import ScorePool
 
-    run = Run(cfg, kind=cfg.body.name, exp_name=f"intersad_t-{cfg.body.name}")
+    run = Run(cfg, kind=cfg.body.name, exp_name=f"intersad_t-{cfg.body.name}", resume_free=RESUME_FREE)
 
-    # Fleets: the training fleet is probed B systems at a time; each test repeat is a new fleet.
-    def train_fleet(seed, num_probe=cfg.train.batch_size):
-        return registry.make_fleet(cfg.env, num_systems=cfg.train.num_systems, anomaly_ratio=cfg.train.anomaly_ratio,
-                                   num_probe=num_probe, seed=seed)
-
-    def test_fleet(seed, defect=cfg.env.defect, obs_noise=cfg.env.obs_noise):
-        return registry.make_fleet(cfg.env, defect=defect, obs_noise=obs_noise, num_systems=cfg.test.num_systems,
-                                   anomaly_ratio=cfg.test.anomaly_ratio, seed=seed)
-
-    # The test fleets' settings: env.defect and env.obs_noise, or each of test.defects x test.obs_noise
-    # (one table each, the probes trained once); a defect the body cannot take is refused here, before training.
-    test_defects = OmegaConf.to_container(cfg.test.defects) if cfg.test.defects else [cfg.env.defect]
-    test_noises = list(cfg.test.obs_noise) if cfg.test.obs_noise is not None else [cfg.env.obs_noise]
-    for defect in test_defects:
-        try:
-            registry.make_fleet(cfg.env, defect=defect, num_systems=1, anomaly_ratio=0.0)
-        except ValueError as e:  # DefectError included
-            raise ConfigError(f"{'test.defects' if cfg.test.defects else 'env.defect'}={defect}: {e}") from e
-
-    probe_spec = train_fleet(cfg.seed)
+    # Fleets: the training fleet is probed B systems at a time; each test repeat is a new fleet, of each
+    # defect and noise the tables are of (a defect the body cannot take is refused here, before training).
+    test_defects, test_noises = test_settings(cfg)
+    probe_spec = train_fleet(cfg, cfg.seed)
     obs_dim, action_dim = probe_spec.observation_spec[OBS].shape[-1], probe_spec.action_spec.shape[-1]
-
-    # Models (components/registry.py): policy (400-300 MLP, tanh), encoder and decoder over the T-step (s, a) sequence.
-    def policy():
-        return build("policy", cfg.policy, obs_dim=obs_dim, action_dim=action_dim)
-
-    sizes = dict(obs_dim=obs_dim, action_dim=action_dim, hidden=cfg.model.hidden, embed_dim=cfg.model.embed_dim,
-                 horizon=cfg.env.horizon)
-
-    detector, feature = build("detector", cfg.test.detector), cfg.test.feature
-    proxy_detectors = registry.detectors(cfg.proxy.detectors)
-    random_detectors = registry.detectors(cfg.baselines.detectors, name=registry.label)
 
     # InterSAD-T: the open-loop probe, and the detector reading it, that best reveal perturbed bodies
     # (label-free): the search maximises the sensitivity proxy, nominal bodies and randomly perturbed
@@ -225,7 +200,88 @@ def main(cfg: DictConfig) -> None:
     with ScorePool(cfg.workers, address=cfg.ray.address) as pool:
         searches = run.searches("InterSAD-T", proxies, horizon=cfg.env.horizon, action_dim=action_dim, pool=pool)
 
-    # Every trained method once per training seed; each seed's results are its own, the table pools them.
+    # Training: every trained method once per training seed; each seed's results are its own, the table
+    # pools them. The searched probes and the baselines' policies, then the paper's loop and its ablations.
+    methods = searched_methods(cfg, run, searches, proxies, obs_dim, action_dim)
+    if cfg.baselines.paper_loop:
+        methods += paper_loop(cfg, run, proxies, obs_dim, action_dim)
+
+    # Evaluation: every method on the same test fleets, initial states and noise draws.
+    sections = []
+    for defect, noise in ((d, n) for d in test_defects for n in test_noises):
+        results = evaluate(methods, lambda seed: test_fleet(cfg, seed, defect, noise), repeats=cfg.test.repeats,
+                           seed=cfg.test.seed, progress=run.progress)
+        tags = {**({"defect": defect} if cfg.test.defects else {}),
+                **({"obs_noise": noise} if cfg.test.obs_noise is not None else {})}
+        sections.append((tags, results))
+    payload = (tables(sections[0][1], methods) if not sections[0][0] else
+               {"runs": [{**tags, **tables(results, methods)} for tags, results in sections]})
+
+    # Diagnosis: what is wrong with the systems each seed's InterSAD-T flags, on each defect's first
+    # test fleet; the true defect and the labels are read to measure it, never by it.
+    if cfg.diagnosis.enabled:
+        payload["diagnosis"] = diagnose(cfg, [m for m in methods if m.name == "InterSAD-T"], test_defects,
+                                        test_noises)
+
+    # Report: the table per test setting, ROC curves and embeddings, the logger's.
+    run.report(sections, payload,
+               title=f"InterSAD-T on {cfg.body.name}: ROC-AUC / AP over {cfg.test.repeats} test fleets",
+               embed=["InterSAD-T"] + (["RS-iForest"] if cfg.baselines.random else []))
+    if cfg.diagnosis.enabled:
+        from intersad.diagnosis import table
+
+        print(f"\nDiagnosis of the systems InterSAD-T flags (first test fleet of each defect):\n"
+              f"{table(payload['diagnosis']['rows'])}")
+
+
+# ------------------------------------------------------------------------------ the recipe's parts
+def train_fleet(cfg, seed, every=False):
+    """A training fleet of normal systems (train.anomaly_ratio), probed train.batch_size at a time (all: ``every``)."""
+    from components import registry
+
+    return registry.make_fleet(cfg.env, num_systems=cfg.train.num_systems, anomaly_ratio=cfg.train.anomaly_ratio,
+                               num_probe=None if every else cfg.train.batch_size, seed=seed)
+
+
+def test_fleet(cfg, seed, defect, obs_noise):
+    from components import registry
+
+    return registry.make_fleet(cfg.env, defect=defect, obs_noise=obs_noise, num_systems=cfg.test.num_systems,
+                               anomaly_ratio=cfg.test.anomaly_ratio, seed=seed)
+
+
+def test_settings(cfg) -> tuple[list, list]:
+    """The test fleets' defects and noises: env.defect and env.obs_noise, or each of test.defects x
+    test.obs_noise (one table each, the probes trained once). A defect the body cannot take is refused."""
+    from components import registry
+
+    defects = OmegaConf.to_container(cfg.test.defects) if cfg.test.defects else [cfg.env.defect]
+    noises = list(cfg.test.obs_noise) if cfg.test.obs_noise is not None else [cfg.env.obs_noise]
+    for defect in defects:
+        try:
+            registry.make_fleet(cfg.env, defect=defect, num_systems=1, anomaly_ratio=0.0)
+        except ValueError as e:  # DefectError included
+            raise ConfigError(f"{'test.defects' if cfg.test.defects else 'env.defect'}={defect}: {e}") from e
+    return defects, noises
+
+
+def make_policy(cfg, obs_dim, action_dim):  # components/registry.py: the 400-300 MLP, tanh
+    from components.registry import build
+
+    return build("policy", cfg.policy, obs_dim=obs_dim, action_dim=action_dim)
+
+
+def searched_methods(cfg, run, searches, proxies, obs_dim, action_dim) -> list:
+    """Per seed, InterSAD-T's searched probe and RS-selected's, each read by the detector the proxy
+    chose for it, and DDPG's trained policy; then the random sequences' rows (RS-*)."""
+    import torch
+
+    from components import registry
+    from components.registry import build
+    from intersad.ddpg import train_ddpg
+    from intersad.evaluation import Method, random_probing
+
+    feature, proxy_detectors = cfg.test.feature, registry.named_detectors(cfg.proxy.detectors)
     methods = []
     for seed in run.seeds:
         torch.manual_seed(seed)  # what is built below draws from this seed's stream, as in a run of it alone
@@ -234,9 +290,9 @@ def main(cfg: DictConfig) -> None:
         if cfg.baselines.random:
             best = sensitivity.best_detector(found.rs_selected)[0]
             methods.append(Method("RS-selected", found.rs_selected, proxy_detectors[best], feature, seed=seed))
-
         if cfg.baselines.ddpg:
-            ddpg_actor = train_ddpg(train_fleet(seed), policy(), iterations=cfg.baselines.ddpg_iterations,
+            ddpg_actor = train_ddpg(train_fleet(cfg, seed), make_policy(cfg, obs_dim, action_dim),
+                                    iterations=cfg.baselines.ddpg_iterations,
                                     updates_per_iteration=cfg.baselines.ddpg_updates, seed=seed,
                                     progress=run.progress, checkpointer=run.checkpointer("DDPG", seed),
                                     checkpoint_every=cfg.baselines.ddpg_checkpoint_every, logger=run.logger,
@@ -244,26 +300,41 @@ def main(cfg: DictConfig) -> None:
             methods.append(Method(f"DDPG-{registry.label(cfg.baselines.ddpg_detector)}", ddpg_actor,
                                   build("detector", cfg.baselines.ddpg_detector), feature, seed=seed))
     if cfg.baselines.random:
+        random_detectors = registry.named_detectors(cfg.baselines.detectors, name=registry.label)
         methods += random_probing("RS", cfg.env.horizon, action_dim, feature, random_detectors)
+    return methods
 
-    # The paper's loop and its ablations: SEN moves a policy, reconstruction trains the encoder-decoder.
-    # With train.population a variant's seeds train together, one batch (intersad/population.py).
-    # Policy selection probes every training system at once (normal systems only, no labels); it
-    # re-seeds its fleet on every call, so one fleet per seed serves every variant.
-    paper = variants("InterSAD-T", cfg.baselines.ablations, full_name="InterSAD-T (paper loop)")
-    select_fleets = {seed: train_fleet(seed, num_probe=None) for seed in run.seeds} if cfg.baselines.paper_loop else {}
-    for variant in paper if select_fleets else []:
+
+def paper_loop(cfg, run, proxies, obs_dim, action_dim) -> list:
+    """The paper's loop and its ablations: SEN moves a policy, reconstruction trains the encoder-decoder.
+    With train.population a variant's seeds train together, one batch (intersad/population.py). Policy
+    selection probes every training system at once (normal systems only, no labels); it re-seeds its
+    fleet on every call, so one fleet per seed serves every variant."""
+    import torch
+
+    from components.registry import build
+    from intersad.evaluation import Method, response_spread
+    from intersad.losses import ReconstructionLoss, SENLoss
+    from intersad.replay import make_trajectory_buffer
+    from intersad.run import variants
+
+    detector, feature = build("detector", cfg.test.detector), cfg.test.feature
+    sizes = dict(obs_dim=obs_dim, action_dim=action_dim, hidden=cfg.model.hidden, embed_dim=cfg.model.embed_dim,
+                 horizon=cfg.env.horizon)
+    select_fleets = {seed: train_fleet(cfg, seed, every=True) for seed in run.seeds}
+    methods = []
+    for variant in variants("InterSAD-T", cfg.baselines.ablations, full_name="InterSAD-T (paper loop)"):
         members = {}
         for seed, select_fleet in select_fleets.items():
             torch.manual_seed(seed)  # the same networks whether the seed trains alone or in a population
-            pi, enc = policy(), build("encoder", cfg.model.encoder, **sizes)
+            pi, enc = make_policy(cfg, obs_dim, action_dim), build("encoder", cfg.model.encoder, **sizes)
             dec = build("decoder", cfg.model.decoder, **sizes)
             # the full loop's snapshots are also chosen by the search's proxy (a row of its own): the
             # policy that best reveals perturbed bodies, where the spread keeps the one that neutralises most
             by_proxy = cfg.baselines.proxy_selected and variant.sen and variant.erm
             proxy_pi = copy.deepcopy(pi) if by_proxy else None
             members[seed] = dict(
-                env=train_fleet(seed),
+                env=train_fleet(cfg, seed),
                 policy=pi,
                 model_loss=ReconstructionLoss(enc, dec),
                 sen_loss=SENLoss(pi, enc, form=cfg.sen.form),
@@ -286,49 +357,34 @@ def main(cfg: DictConfig) -> None:
         else:
             for seed, kw in members.items():
                 run.train(variant, seed=seed, **kw)
+    return methods
 
-    def diagnose(probes, defects, noises):  # intersad/diagnosis.py's measure, a table printed
-        nominal, rows = registry.body(cfg.env.body), []
-        settings = {k: cfg.env[k] for k in ("control_timestep", "reset", "mass", "horizon", "backend")}
-        for m, noise in ((m, n) for m in probes for n in noises):
-            diagnosis = Diagnosis(nominal, m.probe, feature=m.feature, obs_noise=noise, seed=m.seed,
-                                  num_systems=cfg.diagnosis.num_systems, null_systems=cfg.diagnosis.null_systems,
-                                  **settings)
-            for value in defects:
-                defect = registry.defect(value, cfg.body.name)
-                single = len(defect.edits) == 1 and (len(defect.edits[0].names) == 1
-                                                       or defect.name in registry.DEFECT_SETS["single_part"])
-                try:
-                    truth = true_cause(nominal, defect)
-                except ValueError:  # an edit of no diagnosis kind: diagnosed, not measured
-                    truth = None
-                row = measure(diagnosis, m, test_fleet(cfg.test.seed, value, noise), truth, single, seed=cfg.test.seed)
-                del row["seconds"]  # wall time: a resumed run's results.json is an uninterrupted one's
-                rows.append({"defect": defect.name, "seed": m.seed, **({"obs_noise": noise} if len(noises) > 1 else {}),
-                             **row})
-        return {"rows": rows, "summary": summary(rows)}
 
-    # Evaluation: every method on the same test fleets, initial states and noise draws.
-    sections = []
-    for defect, noise in ((d, n) for d in test_defects for n in test_noises):
-        results = evaluate(methods, lambda seed: test_fleet(seed, defect, noise), repeats=cfg.test.repeats,
-                           seed=cfg.test.seed, progress=run.progress)
-        tags = {**({"defect": defect} if cfg.test.defects else {}),
-                **({"obs_noise": noise} if cfg.test.obs_noise is not None else {})}
-        sections.append((tags, results))
-    payload = (tables(sections[0][1], methods) if not sections[0][0] else
-               {"runs": [{**tags, **tables(results, methods)} for tags, results in sections]})
+def diagnose(cfg, probes, defects, noises) -> dict:
+    """intersad/diagnosis.py's measure of each probe on each test defect's first fleet: rows and a summary."""
+    from components import registry
+    from intersad.diagnosis import Diagnosis, measure, summary, true_cause
 
-    # Diagnosis: what is wrong with the systems each seed's InterSAD-T flags, on each defect's first
-    # test fleet; the true defect and the labels are read to measure it, never by it.
-    if cfg.diagnosis.enabled:
-        payload["diagnosis"] = diagnose([m for m in methods if m.name == "InterSAD-T"], test_defects, test_noises)
-    run.report(sections, payload,
-               title=f"InterSAD-T on {cfg.body.name}: ROC-AUC / AP over {cfg.test.repeats} test fleets",
-               embed=["InterSAD-T"] + (["RS-iForest"] if cfg.baselines.random else []))
-    if cfg.diagnosis.enabled:
-        print(f"\nDiagnosis of the systems InterSAD-T flags (first test fleet of each defect):\n"
-              f"{table(payload['diagnosis']['rows'])}")
+    nominal, rows = registry.body(cfg.env.body), []
+    settings = {k: cfg.env[k] for k in ("control_timestep", "reset", "mass", "horizon", "backend")}
+    for m, noise in ((m, n) for m in probes for n in noises):
+        diagnosis = Diagnosis(nominal, m.probe, feature=m.feature, obs_noise=noise, seed=m.seed,
+                              num_systems=cfg.diagnosis.num_systems, null_systems=cfg.diagnosis.null_systems,
+                              **settings)
+        for value in defects:
+            defect = registry.defect(value, cfg.body.name)
+            single = len(defect.edits) == 1 and (len(defect.edits[0].names) == 1
+                                                   or defect.name in registry.DEFECT_SETS["single_part"])
+            try:
+                truth = true_cause(nominal, defect)
+            except ValueError:  # an edit of no diagnosis kind: diagnosed, not measured
+                truth = None
+            row = measure(diagnosis, m, test_fleet(cfg, cfg.test.seed, value, noise), truth, single,
+                          seed=cfg.test.seed)
+            del row["seconds"]  # wall time: a resumed run's results.json is an uninterrupted one's
+            rows.append({"defect": defect.name, "seed": m.seed, **({"obs_noise": noise} if len(noises) > 1 else {}),
+                         **row})
+    return {"rows": rows, "summary": summary(rows)}
 
 
 if __name__ == "__main__":

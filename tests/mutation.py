@@ -40,12 +40,14 @@ ROOT = Path(__file__).resolve().parent.parent
 
 # Module -> the test files that exercise it (a mutant counts as killed only by these).
 TESTS = {
-    "intersad/systems.py": ["tests/test_fleet.py", "tests/test_bodies.py", "tests/test_population.py"],
+    "intersad/systems_env.py": ["tests/test_fleet.py", "tests/test_bodies.py", "tests/test_population.py"],
     "intersad/fleet.py": ["tests/test_fleet.py", "tests/test_bodies.py"],
-    "intersad/spec_edits.py": ["tests/test_defects.py"],
+    "intersad/defect_edits.py": ["tests/test_defects.py"],
     "intersad/losses.py": ["tests/test_losses.py", "tests/test_population.py"],  # a population's losses too
     "intersad/training.py": ["tests/test_training.py", "tests/test_population.py"],
     "intersad/population.py": ["tests/test_population.py"],
+    "intersad/stacking.py": ["tests/test_population.py"],
+    "intersad/backends.py": ["tests/test_fleet.py", "tests/test_bodies.py", "tests/test_population.py"],
     "intersad/evaluation.py": ["tests/test_evaluation.py",
                                "tests/test_reliability.py::test_systems_that_diverge_are_ranked_first_by_every_method"
                                "_and_counted",
@@ -218,7 +220,8 @@ def _child(file: str, code, basetemp: Path, log: str) -> None:
         torch.set_num_threads(1)
         if code is not None:
             sys.meta_path.insert(0, _Serve(file[:-3].replace("/", "."), file, code))
-        status = pytest.main(["-x", "-q", "-p", "no:cacheprovider", f"--basetemp={basetemp}", *TESTS[file]])
+        # -n 0: in this child, where the import hook serves the mutant (xdist's workers would import the original)
+        status = pytest.main(["-x", "-q", "-n", "0", "-p", "no:cacheprovider", f"--basetemp={basetemp}", *TESTS[file]])
     finally:
         os._exit(int(status))
 

@@ -5,7 +5,9 @@ The recipes run in this process (``runpy``, as ``python recipes/X.py ARGS`` runs
 table fast; two cases run the real entry points in subprocesses to show they behave the same.
 """
 
+import copy
 import csv
+import dataclasses
 import os
 import re
 import runpy
@@ -21,10 +23,11 @@ from omegaconf import OmegaConf
 
 from components import cli
 from intersad.checkpoint import Checkpointer
-from intersad.config import ConfigError, search_schedule, train_schedule, validate
+from intersad.config import ConfigError, validate
 from intersad.probe_search import SearchSchedule
 from intersad.probes import OpenLoopSequence
 from intersad.report import file_suffixes
+from intersad.training import TrainSchedule
 from tests.test_screening import ARM
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -318,20 +321,50 @@ def _rules(recipe):
     return runpy.run_path(str(ROOT / "recipes" / f"{recipe}.py"))
 
 
-@pytest.mark.parametrize("field,value", [("initial", 0), ("generations", -1), ("population", 0), ("elites", 9),
-                                         ("mutation_std", 0), ("finalists", 1.5)])
-def test_the_search_rules_are_the_search_schedules_own(field, value):
-    cfg = _compose("intersad_t", [f"search.{field}={value}"])
-    with pytest.raises(ValueError) as error:
-        SearchSchedule(**OmegaConf.to_container(cfg.search))
-    assert search_schedule(cfg) == str(error.value) and str(error.value).startswith(f"search.{field}={value}: ")
+SCHEDULES = {"search": SearchSchedule, "train": TrainSchedule}
+# values of every kind a command line gives: the schedules refuse some of them for each of their fields
+TRIED = (-1, 0, 1, 5, 0.5, 1.5, "x", True, None)
+
+
+def _refusal(cls, section, field, value, cfg):
+    """What ``cls`` says of ``section.field=value`` beside the config's other values, or None if it takes it."""
+    values = OmegaConf.to_container(cfg[section], resolve=True)
+    values = {f.name: values[f.name] for f in dataclasses.fields(cls) if f.name in values}
+    try:
+        cls(**{**values, field: value})
+    except (ConfigError, TypeError) as e:
+        return str(e)
+
+
+@pytest.mark.parametrize("recipe", ["intersad_t", "intersad_r"])
+def test_every_value_a_schedule_refuses_the_recipe_refuses_first_with_its_words(recipe):
+    """The schedules' checks are the recipes' rules: ``validate`` (the first thing a recipe runs)
+    refuses every value ``SearchSchedule`` or ``TrainSchedule`` would refuse, with the schedule's own
+    message where no plainer rule spoke first; and a value both take passes."""
+    module, base = _rules(recipe), _compose(recipe, [])
+    refused = 0
+    for section, cls in SCHEDULES.items():
+        for field in (f.name for f in dataclasses.fields(cls) if f.name in base[section]):  # the recipe's keys
+            for value in TRIED:
+                cfg = copy.deepcopy(base)
+                OmegaConf.update(cfg, f"{section}.{field}", value)
+                said = _refusal(cls, section, field, value, cfg)
+                if said is None:
+                    continue
+                refused += 1
+                with pytest.raises(ConfigError) as error:
+                    validate(cfg, module["RULES"], module["CHECKS"])
+                if f"{section}.{field}" in module["RULES"]:  # a plain rule of the key's own spoke first
+                    assert str(error.value).startswith(f"{section}.{field}="), (str(error.value), said)
+                else:  # the schedule's own words ("search.elites=2: must be <= search.initial=1")
+                    assert str(error.value) == said
+    assert refused > 50  # the test tried what matters
+    validate(base, module["RULES"], module["CHECKS"])
 
 
 def test_what_train_schedule_allows_the_recipes_allow():
     module = _rules("intersad_t")
     validate(_compose("intersad_t", ["train.log_every=0"]), module["RULES"], module["CHECKS"])
-    assert train_schedule(_compose("intersad_t", ["train.snapshot_every=-2"])) == (
-        "train.snapshot_every=-2: must be an int >= 0")
 
 
 def test_the_shipped_full_presets_fit_in_memory_for_every_body():

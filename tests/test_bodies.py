@@ -197,7 +197,7 @@ CARTPOLE = Body(
 
 
 def test_user_body_in_a_fleet():
-    from intersad.spec_edits import geom_length
+    from intersad.defect_edits import geom_length
 
     fleet = FleetEnv(CARTPOLE, [None, None, geom_length("pole", scale=1.5)], horizon=5, seed=0)
     check_env_specs(fleet)
@@ -252,7 +252,7 @@ BALL = Body(name="ball", spec=lambda: load_spec(_BALL), observation=lambda r: np
 
 
 def test_a_system_mujoco_raises_on_is_frozen_and_flagged_while_the_rest_goes_on():
-    from intersad.spec_edits import geom_radius
+    from intersad.defect_edits import geom_radius
 
     fleet = FleetEnv(BALL, [None, geom_radius("ball", value=0.99), None], horizon=5, seed=0)
     td = fleet.reset()
@@ -270,7 +270,7 @@ def test_a_system_mujoco_raises_on_is_frozen_and_flagged_while_the_rest_goes_on(
 
 def test_a_system_mujoco_cannot_start_is_flagged_at_its_first_step_while_the_rest_goes_on():
     """A ball that starts in contact (radius past its height) makes MuJoCo raise at reset itself."""
-    from intersad.spec_edits import geom_radius
+    from intersad.defect_edits import geom_radius
 
     fleet = FleetEnv(BALL, [None, geom_radius("ball", value=1.02), None], horizon=3, seed=0)
     td = fleet.reset()

@@ -80,6 +80,25 @@ def test_the_run_signature_ignores_what_a_resume_may_change_and_nothing_else():
     assert run_signature({**config, "model": {"hidden": 9}}) != run_signature(config)
 
 
+@pytest.mark.parametrize("recipe", ["intersad_t", "intersad_r"])
+def test_each_recipe_declares_its_own_resume_free_keys_and_each_is_one_of_its_config(recipe):
+    """Every recipe's config has each key ``RESUME_FREE`` names; a recipe's own are its config's
+    alone (another recipe's would be a key that cannot be typed there)."""
+    import runpy
+
+    from hydra import compose, initialize_config_dir
+    from omegaconf import OmegaConf
+
+    from intersad.config import flatten
+
+    root = Path(__file__).resolve().parents[1]
+    own = runpy.run_path(str(root / "recipes" / f"{recipe}.py"))["RESUME_FREE"]
+    with initialize_config_dir(str(root / "recipes" / "config" / recipe), version_base=None):
+        keys = [k for k, _ in flatten(OmegaConf.to_container(compose("config"), resolve=False))]
+    missing = [f for f in (*RESUME_FREE, *own) if not any(k == f or k.startswith(f + ".") for k in keys)]
+    assert not missing and not set(own) & set(RESUME_FREE), (missing, set(own) & set(RESUME_FREE))
+
+
 def test_a_searched_probe_and_a_trained_loop_rebuild_from_their_checkpoint(tmp_path):
     probe = SharedRandomSequence(5, 3, seed=1)
     _saved(tmp_path / "probe", {"policy": probe})

@@ -11,7 +11,7 @@ from torchrl.envs.utils import ExplorationType, check_env_specs, set_exploration
 from components import registry
 from intersad import keys
 from intersad.ddpg import make_critic, make_loss, train_ddpg
-from intersad.systems import SystemsEnv
+from intersad.systems_env import SystemsEnv
 
 BEST_ACTION = torch.tensor([0.6, -0.4])
 FAST = dict(batch_size=64, warmup_frames=80, critic_hidden=(64, 64), lr_actor=1e-3)

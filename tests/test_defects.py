@@ -9,8 +9,7 @@ from hypothesis import strategies as st
 from components import registry
 from components.bodies import ANT, CHEETAH, HOPPER, QUADRUPED, WALKER
 from components.defects import THICK_ANT, THICK_CHEETAH, THICK_HOPPER, THICK_QUADRUPED, THICK_WALKER
-from intersad.fleet import FleetEnv
-from intersad.spec_edits import (
+from intersad.defect_edits import (
     Defect,
     DefectError,
     actuator_gear,
@@ -24,6 +23,7 @@ from intersad.spec_edits import (
     joint_damping,
     joint_stiffness,
 )
+from intersad.fleet import FleetEnv
 
 CHEETAH_CAPSULES = ["torso", "head", "bthigh", "bshin", "bfoot", "fthigh", "fshin", "ffoot"]
 

@@ -8,11 +8,11 @@ import torch
 
 from components import registry
 from intersad import keys
+from intersad.defect_edits import Defect, actuator_gear, geom_radius, joint_damping, joint_stiffness
 from intersad.diagnosis import CONFIDENT, Cause, Diagnosis, Finding, Truth, assess, candidate_causes, true_cause
 from intersad.evaluation import Method, probe
 from intersad.features import features
 from intersad.probes import OpenLoopSequence
-from intersad.spec_edits import Defect, actuator_gear, geom_radius, joint_damping, joint_stiffness
 from tests.test_screening import write_arm
 
 SMALL = dict(num_systems=4, num_normal=48, null_systems=300, horizon=5)  # seconds, not the defaults' tens

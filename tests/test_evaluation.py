@@ -9,6 +9,7 @@ from components import registry
 from components.detectors import LOF, OCSVM, IForest
 from components.registry import DETECTORS, build
 from intersad import keys
+from intersad.defect_edits import Defect, actuator_gear
 from intersad.evaluation import (
     Method,
     evaluate,
@@ -21,7 +22,6 @@ from intersad.evaluation import (
 )
 from intersad.features import features
 from intersad.probes import OpenLoopSequence, SharedRandomSequence
-from intersad.spec_edits import Defect, actuator_gear
 
 HORIZON, OBS_DIM, ACTION_DIM = 4, 17, 6
 # three times the motor strength: any probe that moves the body shows it

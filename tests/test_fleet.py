@@ -21,10 +21,10 @@ from components.bodies import CHEETAH
 from components.defects import THICK_CHEETAH
 from components.registry import BODIES
 from intersad import keys
-from intersad.anomalies import RewardBias, choose_anomalous
+from intersad.defect_edits import Defect, DefectError, actuator_gear, geom_radius
 from intersad.fleet import FleetEnv, make_fleet
-from intersad.spec_edits import Defect, DefectError, actuator_gear, geom_radius
-from intersad.systems import SystemsEnv
+from intersad.reward_anomalies import RewardBias
+from intersad.systems_env import SystemsEnv, choose_anomalous
 
 
 def _random_actions(fleet, steps, seed=0):

@@ -11,7 +11,7 @@ from components.registry import ENCODERS
 from intersad import keys
 from intersad.losses import ReconstructionLoss, RewardPredictionLoss, SENLoss
 from intersad.probes import PerSystemRandom, SharedRandomSequence
-from intersad.systems import SystemsEnv
+from intersad.systems_env import SystemsEnv
 
 B, T, OBS, ACT = 8, 5, 3, 2
 

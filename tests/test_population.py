@@ -14,8 +14,9 @@ from components.registry import ENCODERS
 from intersad import keys
 from intersad.checkpoint import Checkpointer
 from intersad.losses import ReconstructionLoss, SENLoss
-from intersad.population import PopulationFleet, StackedModules, member_linear
+from intersad.population import PopulationFleet
 from intersad.replay import make_trajectory_buffer
+from intersad.stacking import StackedModules, member_linear
 from intersad.training import Member, TrainSchedule, train, train_population
 
 SCHEDULE = dict(iterations=8, warmup=3, select_every=2, checkpoint_every=0, log_every=1)

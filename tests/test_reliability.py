@@ -376,9 +376,9 @@ class _Backwards(BaseEstimator):
 
 def test_systems_that_diverge_are_ranked_first_by_every_method_and_counted():
     from components.detectors import LOF, IForest
+    from intersad.defect_edits import Defect, joint_damping
     from intersad.evaluation import Method, evaluate, tables
     from intersad.probes import SharedRandomSequence
-    from intersad.spec_edits import Defect, joint_damping
 
     unstable_knee = Defect(joint_damping(["bthigh"], value=-1e4), name="negative_damping")
     methods = [Method(name, lambda r: SharedRandomSequence(10, 6, seed=r), detector, "state")

@@ -9,7 +9,7 @@ from intersad.features import features
 from intersad.metrics import roc_auc
 from intersad.probe_search import SearchSchedule, search_probe
 from intersad.probes import SharedRandomSequence
-from intersad.sensitivity import SignalToNoise
+from intersad.signal_to_noise import SignalToNoise
 
 ROBOTS = dict(name="cheetah_reward", kind="fleet", body="cheetah", reward_anomaly="scale", obs_noise=0.02, horizon=10)
 
@@ -42,7 +42,7 @@ def test_searching_it_finds_a_probe_that_reveals_a_mis_scaled_sensor_better_than
     found = search_probe(snr, 10, 6, schedule=SearchSchedule(initial=8, generations=4, population=8, elites=2,
                                                               finalists=0), seed=0, progress=False)
     test = robots(400, anomaly_ratio=0.1, scale=1.2, seed=50)
-    detector = registry.detectors(["ocsvm"])["ocsvm"]
+    detector = registry.named_detectors(["ocsvm"])["ocsvm"]
 
     def auc(policy):
         test.set_seed(7)

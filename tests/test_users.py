@@ -11,7 +11,8 @@ from torchrl.envs.utils import check_env_specs
 from components.users import WEIGHTS_ENV_VAR, SyntheticUsersEnv, VirtualTaobaoEnv, make_users, users_env
 from components.users.virtualtaobao import SHA1
 from intersad import keys
-from intersad.anomalies import FakeClicks, RewardBias, RewardScale, choose_anomalous
+from intersad.reward_anomalies import FakeClicks, RewardBias, RewardScale
+from intersad.systems_env import choose_anomalous
 
 REPO = Path(__file__).resolve().parents[1]
 VT_DIR = Path(os.environ.get(WEIGHTS_ENV_VAR) or REPO.parent / "shared" / "virtualtaobao")

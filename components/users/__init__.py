@@ -4,7 +4,7 @@
 - ``VirtualTaobaoEnv`` (``virtualtaobao``): the released VirtualTaobao simulator (Shi et al.,
   AAAI 2019), read from a directory the caller names.
 Both share VirtualTaobao's state layout (``users_env``). Anomalies (fake clicks) come from
-``intersad.anomalies``; this package must not decide what is anomalous by itself.
+``intersad.reward_anomalies``; this package must not decide what is anomalous by itself.
 """
 
 from __future__ import annotations
@@ -15,7 +15,8 @@ import os
 from components.users import users_env
 from components.users.synthetic import SyntheticUsersEnv
 from components.users.virtualtaobao import VirtualTaobaoEnv
-from intersad.anomalies import FakeClicks, choose_anomalous
+from intersad.reward_anomalies import FakeClicks
+from intersad.systems_env import choose_anomalous
 
 WEIGHTS_ENV_VAR = "INTERSAD_VIRTUALTAOBAO"
 
@@ -46,7 +47,7 @@ def make_users(
             Use different seeds for a training and a test fleet.
         weights_dir: the model directory of a simulator that reads one (VirtualTaobao); default:
             the ``INTERSAD_VIRTUALTAOBAO`` environment variable.
-        num_probe, horizon, obs_noise: see ``intersad.systems.SystemsEnv``; ``kwargs`` go to ``simulator``.
+        num_probe, horizon, obs_noise: see ``intersad.systems_env.SystemsEnv``; ``kwargs`` go to ``simulator``.
     """
     if not (isinstance(simulator, type) and issubclass(simulator, users_env.UsersEnv)):
         raise TypeError(f"simulator={simulator!r}: expected a UsersEnv class (short names: components/registry.py)")

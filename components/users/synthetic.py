@@ -29,7 +29,7 @@ VirtualTaobao: 87%, 11%, 1.4%), so a fake click is buried in noise. A policy tha
 profile can hold ``s`` between two thresholds (most users can reach ``s > 3.3``) and get the same
 count page after page: then a fake click, up or down, stands out.
 
-It must not add anomalies (see ``intersad.anomalies``) nor read labels.
+It must not add anomalies (see ``intersad.reward_anomalies``) nor read labels.
 """
 
 from __future__ import annotations

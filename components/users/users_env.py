@@ -15,7 +15,7 @@ import hashlib
 
 import torch
 
-from intersad.systems import SystemsEnv
+from intersad.systems_env import SystemsEnv
 
 GROUP_SIZES = (8, 8, 11, 11, 11, 11, 2, 2, 3, 18, 3)
 PROFILE_DIM = sum(GROUP_SIZES)  # 88

@@ -24,7 +24,7 @@ user click exactly 5 times on every page, so a probing policy can remove the cli
 
 The model files are data: the caller names their directory, nothing is downloaded, and each
 file's sha1 is checked against the released one. This module must not add anomalies (see
-``intersad.anomalies``) nor read labels.
+``intersad.reward_anomalies``) nor read labels.
 """
 
 from __future__ import annotations

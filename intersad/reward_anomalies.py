@@ -8,7 +8,6 @@ the environment's ``generator``, so a seeded fleet replays the same anomalies.
 
 - ``FakeClicks``: the InterSAD paper's fake-clicking users (recommender fleets).
 - ``RewardBias`` / ``RewardScale``: a biased or mis-scaled reward sensor (robot fleets).
-- ``choose_anomalous``: which systems of a fleet are anomalous, an exact count, seeded.
 
 It must not touch observations or actions, and nothing here is read by training.
 """
@@ -18,19 +17,6 @@ from __future__ import annotations
 import math
 
 import torch
-
-
-def choose_anomalous(num_systems: int, ratio: float, seed: int = 0) -> torch.Tensor:
-    """bool ``[num_systems]`` with exactly ``round(num_systems * ratio)`` (half up) True, at seeded places."""
-    if num_systems < 1:
-        raise ValueError(f"num_systems={num_systems} must be >= 1")
-    if not 0.0 <= ratio <= 1.0:
-        raise ValueError(f"ratio={ratio} must be in [0, 1]")
-    count = math.floor(num_systems * ratio + 0.5)  # half up: Python's round(2.5) == 2 would surprise
-    chosen = torch.randperm(num_systems, generator=torch.Generator().manual_seed(seed))[:count]
-    mask = torch.zeros(num_systems, dtype=torch.bool)
-    mask[chosen] = True
-    return mask
 
 
 def _as_mask(anomalous) -> torch.Tensor:

@@ -6,10 +6,17 @@ probing horizon T, observation noise, the ground-truth labels and the system ind
 under ``keys.SYSTEM`` (never read by training), action validation and seeding. A subclass only
 simulates: ``_reset_systems`` and ``_step_systems``.
 
+Its slot interface (``choose_slots``, ``restart``, ``observe``, ``observe_reward``, ``check_action``,
+``share_slot_state``) is a reset and a step taken apart: what drives several envs at once
+(``intersad.population.PopulationFleet``, one physics call for K fleets) calls instead of
+``reset``/``step``, so that each env still draws what it draws alone.
+
 It must not know about policies, encoders or detectors.
 """
 
 from __future__ import annotations
+
+import math
 
 import torch
 from tensordict import TensorDict, TensorDictBase
@@ -32,7 +39,7 @@ class SystemsEnv(EnvBase):
         horizon: T, steps per probe; the episode is truncated after T steps.
         obs_noise: sigma of the Gaussian noise added to every observed state.
         seed: seeds the slot draws, the noise and the subclass's own randomness.
-        reward_anomaly: optional reward-anomaly mechanism (see ``intersad.anomalies``): an object
+        reward_anomaly: optional reward-anomaly mechanism (see ``intersad.reward_anomalies``): an object
             with ``anomalous`` (bool ``[N]``, ORed into ``labels``), ``reset(system_index, slots,
             generator)`` called when systems enter slots, and ``__call__(reward [B], system_index [B],
             step [B], generator) -> reward [B]`` applied to every step's reward. It models what the
@@ -167,10 +174,20 @@ class SystemsEnv(EnvBase):
         mask = None
         if tensordict is not None and "_reset" in tensordict.keys():
             mask = tensordict["_reset"].reshape(self.batch_size)
-        slots, chosen = self._choose(mask)
-        return self._restarted(slots, chosen, self._reset_systems(chosen, slots))
+        slots, chosen = self.choose_slots(mask)
+        return self.restart(slots, chosen, self._reset_systems(chosen, slots))
 
-    def _choose(self, mask: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
+    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
+        action = tensordict[keys.ACTION]
+        self.check_action(action)
+        obs, reward, unstable = self._step_systems(action)
+        reward = self.observe_reward(reward)
+        self._steps += 1
+        self._unstable |= unstable
+        return self._tensordict(self._fields(obs.to(torch.float32), reward=reward))
+
+    # ------------------------------------------------------------------ slot interface
+    def choose_slots(self, mask: torch.Tensor | None) -> tuple[torch.Tensor, torch.Tensor]:
         """A reset's first half: the slots it restarts (``mask``, or all) and the systems they now hold."""
         self._episode_rng_state = self.rng_state()
         slots = torch.arange(self.num_probe) if mask is None else mask.nonzero().squeeze(-1)
@@ -189,7 +206,7 @@ class SystemsEnv(EnvBase):
         self._unstable[slots] = False
         return slots, chosen
 
-    def _restarted(self, slots: torch.Tensor, chosen: torch.Tensor, clean: torch.Tensor) -> TensorDictBase:
+    def restart(self, slots: torch.Tensor, chosen: torch.Tensor, clean: torch.Tensor) -> TensorDictBase:
         """A reset's second half: the output once the systems ``chosen`` restarted in ``slots`` at the
         clean observations ``clean``, their reward anomaly reset and noise drawn."""
         obs = torch.empty(self.num_probe, self.observation_spec[keys.OBS].shape[-1])
@@ -199,21 +216,29 @@ class SystemsEnv(EnvBase):
             self.reward_anomaly.reset(chosen, slots, self._generator)
         return self._output(obs, reward=None)
 
-    def _step(self, tensordict: TensorDictBase) -> TensorDictBase:
-        action = tensordict[keys.ACTION]
-        self._check_action(action)
-        return self._tensordict(self._advance(*self._step_systems(action)))
-
-    def _advance(self, obs: torch.Tensor, reward: torch.Tensor, unstable: torch.Tensor) -> dict:
-        """What a step returns once the systems moved (reward anomaly, step count, instability, noise),
-        as the fields of its tensordict."""
+    def observe_reward(self, reward: torch.Tensor) -> torch.Tensor:
+        """What the observer receives of the slots' rewards ``[B]`` this step: the reward anomaly applied
+        (before the step count advances), drawn from this env's generator."""
         if self.reward_anomaly is not None:
             reward = self.reward_anomaly(reward, self._slots, self._steps, self._generator)
-        self._steps += 1
-        self._unstable |= unstable
-        return self._fields(obs.to(torch.float32), reward=reward)
+        return reward
 
-    def _check_action(self, action: torch.Tensor) -> None:
+    @property
+    def slot_state(self) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """``(system in each slot, steps taken, unstable)``, each ``[B]``: the bookkeeping a step updates."""
+        return self._slots, self._steps, self._unstable
+
+    def share_slot_state(self, slots: torch.Tensor, steps: torch.Tensor, unstable: torch.Tensor) -> None:
+        """Keep the slot bookkeeping in the tensors given (views of a population's ``[K, B]`` rows), so
+        that the population's one update per step is this env's too. Values as ``slot_state``'s."""
+        for name, new, old in zip(("slots", "steps", "unstable"), (slots, steps, unstable), self.slot_state):
+            if new.shape != old.shape or new.dtype != old.dtype:
+                raise ValueError(f"share_slot_state: {name} is {new.dtype} {tuple(new.shape)}, "
+                                 f"expected {old.dtype} {tuple(old.shape)}")
+        self._slots, self._steps, self._unstable = slots, steps, unstable
+
+    def check_action(self, action: torch.Tensor) -> None:
+        """Refuse an action of the wrong shape or a non-finite one, naming the systems it was for."""
         expected = self._action_shape  # not self.action_spec: a spec lookup on every step
         if action.shape != expected:
             raise ValueError(f"{type(self).__name__}: action has shape {tuple(action.shape)}, "
@@ -231,10 +256,10 @@ class SystemsEnv(EnvBase):
         return TensorDict(fields, batch_size=self.batch_size, device=self.device)
 
     def _fields(self, obs: torch.Tensor, reward: torch.Tensor | None) -> dict:
-        return step_fields(self._observed(obs), reward, self._steps, self.horizon, self.system_ids[self._slots],
+        return step_fields(self.observe(obs), reward, self._steps, self.horizon, self.system_ids[self._slots],
                            self.labels[self._slots], self._unstable)
 
-    def _observed(self, obs: torch.Tensor) -> torch.Tensor:
+    def observe(self, obs: torch.Tensor) -> torch.Tensor:
         """What the observer sees of the clean states ``obs``: their noise drawn from this env's generator."""
         if self.obs_noise > 0:
             obs = torch.randn(obs.shape, generator=self._generator).mul_(self.obs_noise).add_(obs)
@@ -261,3 +286,16 @@ def step_fields(obs: torch.Tensor, reward: torch.Tensor | None, steps: torch.Ten
     if reward is not None:
         fields[keys.REWARD] = torch.as_tensor(reward, dtype=torch.float32).reshape(*steps.shape, 1)
     return fields
+
+
+def choose_anomalous(num_systems: int, ratio: float, seed: int = 0) -> torch.Tensor:
+    """bool ``[num_systems]`` with exactly ``round(num_systems * ratio)`` (half up) True, at seeded places."""
+    if num_systems < 1:
+        raise ValueError(f"num_systems={num_systems} must be >= 1")
+    if not 0.0 <= ratio <= 1.0:
+        raise ValueError(f"ratio={ratio} must be in [0, 1]")
+    count = math.floor(num_systems * ratio + 0.5)  # half up: Python's round(2.5) == 2 would surprise
+    chosen = torch.randperm(num_systems, generator=torch.Generator().manual_seed(seed))[:count]
+    mask = torch.zeros(num_systems, dtype=torch.bool)
+    mask[chosen] = True
+    return mask
