@@ -52,7 +52,8 @@ RULES = {
     "detectability.radius": numbers(min_len=2, min=0), "detectability.gear": numbers(min_len=2, min=0),
 }
 # every task: quiet, CSV logs, one physics thread (a sweep runs one task per core)
-COMMON = ("progress=false", "logger.backend=csv", "env.nthread=1")
+# every task: no diagnosis (a figure reads the tables only)
+COMMON = ("progress=false", "logger.backend=csv", "env.nthread=1", "diagnosis.enabled=false")
 
 
 def _list(values) -> str:

@@ -141,6 +141,7 @@ def test_hydra_flags_pass_through_unchecked(monkeypatch, capsys, tmp_path):
     assert code == 0 and not (tmp_path / "checkpoints").exists()
 
 
+@pytest.mark.slow
 def test_the_real_entry_points_behave_the_same(tmp_path, robot_checkpoint):
     recipe = subprocess.run([sys.executable, str(ROOT / "recipes" / "intersad_t.py"), "preset=smoke",
                              f"run_dir={tmp_path / 'run'}", "train.batchsize=16"],

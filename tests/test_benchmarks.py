@@ -14,6 +14,7 @@ import pytest
 ROOT = Path(__file__).resolve().parents[1]
 
 
+@pytest.mark.slow
 def test_the_fleet_benchmark_prints_its_json_last():
     """benchmarks/fleet_step.py at a tiny size: the last line carries every key docs/performance.md names."""
     out = subprocess.run([sys.executable, "benchmarks/fleet_step.py", "--systems", "8", "--steps", "12",
@@ -26,6 +27,7 @@ def test_the_fleet_benchmark_prints_its_json_last():
     assert len(result["rounds"]["fast"]) == 2
 
 
+@pytest.mark.slow
 def test_the_training_speed_benchmark_prints_its_json_last():
     """benchmarks/train_step.py at a tiny size: the keys docs/performance.md names, a floor under the loop, bad sizes
     refused."""
@@ -42,6 +44,7 @@ def test_the_training_speed_benchmark_prints_its_json_last():
     assert bad.returncode == 2 and "--skip=5 must be a multiple of train.log_every=10" in bad.stderr
 
 
+@pytest.mark.slow
 def test_the_search_benchmark_prints_its_json_last():
     """benchmarks/search_step.py at a tiny size: both candidate times, their ratio, the rank
     correlations and a search's wall time; fewer than 3 sequences refused."""
@@ -61,6 +64,7 @@ def test_the_search_benchmark_prints_its_json_last():
     assert bad.returncode == 2 and "--sequences 2" in bad.stderr
 
 
+@pytest.mark.slow
 def test_the_diagnosis_benchmark_prints_its_json_last():
     """benchmarks/diagnosis.py at a tiny size: a row per shipped defect of the body, the summary's shares."""
     out = subprocess.run([sys.executable, "benchmarks/diagnosis.py", "--body", "hopper", "--systems", "40", "--small"],

@@ -317,6 +317,7 @@ def test_unseen_defect_on_the_wrong_body_names_it():
         registry.make_fleet("cheetah", num_systems=10, anomaly_ratio=0.1, defect="weak_right_leg_walker")
 
 
+@pytest.mark.slow
 def test_calibration_script_prints_its_json_last():
     """benchmarks/calibrate_defects.py at a tiny size, on a shipped defect and on a candidate."""
     import json

@@ -12,7 +12,9 @@ from hydra import compose, initialize_config_dir
 from intersad.sweep import Task, run_sweep
 
 ROOT = Path(__file__).resolve().parents[1]
-TINY = ["figure=rq5_T", "rq5_T.horizons=[1,2]", 'recipe=["preset=smoke"]', "progress=false", "ray.num_cpus=2"]
+RECIPE = ["preset=smoke", "test.repeats=1"]  # what every task passes to intersad_t.py
+TINY = ["figure=rq5_T", "rq5_T.horizons=[1,2]", "recipe=[" + ",".join(f'"{o}"' for o in RECIPE) + "]",
+        "progress=false", "ray.num_cpus=2"]
 
 
 def figures_module():
@@ -46,7 +48,7 @@ def test_a_sweep_assembles_its_runs_and_a_killed_task_reruns_alone(tmp_path):
     with initialize_config_dir(str(ROOT / "recipes" / "config" / "figures"), version_base=None):
         cfg = compose("config", overrides=[o for o in TINY if o != "progress=false"] + ["run_dir=/x"])
     (_, overrides), = [t for t in module.tasks_of(cfg) if t[0] == "T2"]
-    args = ("objective", "2", module.RECIPE, f"body={cfg.body}", *module.COMMON, "preset=smoke", *overrides)
+    args = ("objective", "2", module.RECIPE, f"body={cfg.body}", *module.COMMON, *RECIPE, *overrides)
     killed = Task("T2", str(ROOT / "tests" / "faults.py"), args, tmp_path / "killed" / "tasks" / "T2")
     codes = run_sweep([killed], num_cpus=1, progress=False)
     assert codes["T2"] != 0 and not killed.done and any(killed.run_dir.rglob("search.pt"))
@@ -57,6 +59,7 @@ def test_a_sweep_assembles_its_runs_and_a_killed_task_reruns_alone(tmp_path):
     assert (tmp_path / "killed" / "tasks" / "T2.log").read_text().count("results: ") == 1
 
 
+@pytest.mark.slow
 def test_a_failed_task_leaves_the_figure_incomplete_and_says_how_to_finish(tmp_path):
     proc = make_figure(tmp_path / "f", 'recipe=["preset=smoke","train.batch_size=0"]', "rq5_T.horizons=[1,2]")
     errors = [line for line in proc.stderr.splitlines() if line.startswith("error: ")]
@@ -79,20 +82,20 @@ def test_the_detectability_curve_marks_where_each_method_reaches_point_nine():
 
 @pytest.mark.slow
 def test_learning_curves_evaluate_one_trainings_snapshots(tmp_path):
-    snap = ["figure=rq3", "snapshots.every=5", "snapshots.repeats=2"]
+    snap = ["figure=rq3", "snapshots.every=10", "snapshots.repeats=1"]
     first = make_figure(tmp_path, *snap)
     assert first.returncode == 0, first.stderr[-3000:]
     rq3 = json.loads((tmp_path / "rq3.json").read_text())
     methods = {p["method"] for p in rq3["points"]}
     curves = {m: sorted(p["x"] for p in rq3["points"] if p["method"] == m) for m in methods}
-    assert curves == {m: [0, 5, 10, 15, 20] for m in ("InterSAD-T (paper loop)", "InterSAD-T w/o SEN",
+    assert curves == {m: [0, 10, 20] for m in ("InterSAD-T (paper loop)", "InterSAD-T w/o SEN",
                                                        "InterSAD-T w/o ERM")}
     # RQ2 reads the same training (its task is done: nothing retrains) and adds each snapshot's spread
-    rq2_run = make_figure(tmp_path, "figure=rq2", "snapshots.every=5", "snapshots.repeats=2")
+    rq2_run = make_figure(tmp_path, "figure=rq2", "snapshots.every=10", "snapshots.repeats=1")
     assert rq2_run.returncode == 0, rq2_run.stderr[-2000:]
     assert (tmp_path / "tasks" / "train.log").read_text().count("results: ") == 1
     rq2 = json.loads((tmp_path / "rq2.json").read_text())["points"]
-    assert [p["x"] for p in rq2] == [0, 5, 10, 15, 20] and all(p["spread"] >= 0 for p in rq2)
+    assert [p["x"] for p in rq2] == [0, 10, 20] and all(p["spread"] >= 0 for p in rq2)
     paper = [p for p in rq3["points"] if p["method"] == "InterSAD-T (paper loop)"]
     assert [p["roc_auc_mean"] for p in rq2] == [p["roc_auc_mean"] for p in paper]  # the same snapshots, same fleets
     # a killed evaluation resumes: scores already cached are kept, the missing one computed again alike

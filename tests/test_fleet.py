@@ -189,6 +189,7 @@ def test_collector_gives_b_by_t_batches():
         assert torch.equal(batch[keys.LABEL], fleet.labels[index])
 
 
+@pytest.mark.slow
 def test_multisync_collector_over_shards():
     fleet = registry.make_fleet("cheetah", num_systems=8, anomaly_ratio=0.25, horizon=4, tolerance=0.01, seed=0,
                                 nthread=1)

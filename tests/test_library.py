@@ -44,6 +44,7 @@ def test_the_face_doctests_pass():
     assert results.attempted >= 30 and results.failed == 0, results
 
 
+@pytest.mark.slow
 def test_version_is_the_installed_distribution_s():
     from importlib.metadata import version
 

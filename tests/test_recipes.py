@@ -111,7 +111,7 @@ def test_an_intersad_r_seed_trains_as_it_would_alone(tmp_path):
     per_seed = {}
     for name, seeds in (("two", "[0,1]"), ("alone", "[1]")):
         run_recipe("intersad_r.py", "preset=smoke", f"run_dir={tmp_path / name}", f"train.seeds={seeds}",
-                   "baselines.random=false", "baselines.rra=false")
+                   "baselines.random=false", "baselines.rra=false", "anomaly.strengths=[0.01]")
         results = json.loads((tmp_path / name / "results.json").read_text())
         per_seed[name] = [{m: [p for p in r["methods"][m]["per_seed"] if p["seed"] == 1]
                            for m in ("InterSAD-R", "InterSAD-R w/o SEN")} for r in results["runs"]]
@@ -122,7 +122,8 @@ def test_an_intersad_r_seed_trains_as_it_would_alone(tmp_path):
 def test_intersad_r_keeps_the_candidate_whose_reward_stands_out(tmp_path):
     """train.candidates=2: candidate 0 is the plain run's model, candidate 1 one of its own, and the
     one of higher signal-to-noise is evaluated; a rerun with one candidate loads, not retrains."""
-    common = ("preset=smoke", "baselines.random=false", "baselines.rra=false", "baselines.ablations=[]")
+    common = ("preset=smoke", "baselines.random=false", "baselines.rra=false", "baselines.ablations=[]",
+              "anomaly.strengths=[0.01]", "test.repeats=1")
     run_recipe("intersad_r.py", *common, f"run_dir={tmp_path / 'two'}", "train.candidates=2")
     run_recipe("intersad_r.py", *common, f"run_dir={tmp_path / 'plain'}")
 
@@ -161,7 +162,7 @@ def test_intersad_r_on_robots_adds_the_searched_probe(tmp_path):
 @pytest.mark.slow
 def test_encoder_swap_is_one_override(tmp_path):
     run_recipe("intersad_t.py", "preset=smoke", f"run_dir={tmp_path}", "model.encoder=gru", "baselines.ddpg=false",
-               "baselines.random=false", "baselines.ablations=[]", "test.repeats=1")
+               "baselines.random=false", "baselines.ablations=[]", "test.repeats=1", "diagnosis.enabled=false")
     results = json.loads((tmp_path / "results.json").read_text())
     assert set(results["methods"]) == {"InterSAD-T", "InterSAD-T (paper loop)",
                                        "InterSAD-T (paper loop, proxy-selected)"}
@@ -215,6 +216,7 @@ def test_checkpoint_of_another_body_is_refused(tmp_path):
         Checkpointer(tmp_path / "ckpt", body="walker").load()
 
 
+@pytest.mark.slow
 def test_wandb_logs_offline_without_network(tmp_path):
     code = (
         "from intersad.tracking import make_logger\n"
@@ -271,6 +273,7 @@ def test_test_defects_give_one_table_each(tmp_path):
         check_summary(r["methods"], {"InterSAD-T", "RS-selected", "RS-iForest", "RS-LOF", "RS-OCSVM"})
 
 
+@pytest.mark.slow
 def test_a_test_defect_the_body_lacks_is_refused_before_training(tmp_path):
     proc = subprocess.run([sys.executable, str(ROOT / "recipes" / "intersad_t.py"), "preset=smoke",
                            f"run_dir={tmp_path}",

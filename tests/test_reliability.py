@@ -163,6 +163,7 @@ def _one_line_error(proc, run_dir):
     return errors[0]
 
 
+@pytest.mark.slow
 def test_a_config_error_is_one_line_and_status_2_before_anything_trains(tmp_path):
     cases = [("intersad_t", ["train.batch_size=0"], "error: train.batch_size=0: must be an int >= 2"),
              ("intersad_t", ["env.defect=thick_walker"], "error: env.defect=thick_walker: defect 'thick_walker' on"),
@@ -184,6 +185,7 @@ def test_resume_config_changes_ignore_what_cannot_change_results():
 
 
 # ------------------------------------------------------------------------------------------ files
+@pytest.mark.slow
 def test_a_truncated_or_foreign_checkpoint_is_one_line_naming_the_path(tmp_path):
     bad = tmp_path / "checkpoint.pt"
     bad.write_bytes(b"PK\x03\x04 not really a checkpoint")
@@ -201,6 +203,7 @@ def test_a_truncated_or_foreign_checkpoint_is_one_line_naming_the_path(tmp_path)
     assert proc.returncode == 2 and proc.stderr.strip().splitlines()[-1].startswith(f"error: {bad}: not an InterSAD")
 
 
+@pytest.mark.slow
 def test_a_checkpoint_that_runs_code_is_refused_by_score_screen_and_a_resume_without_running_it(tmp_path, capsys):
     from components.cli import main as intersad
     from tests.test_checkpoint import RunsCode

@@ -81,6 +81,7 @@ def test_metric_names_are_path_safe_and_rewind_cuts_what_was_logged(tmp_path):
     assert path.read_text().splitlines() == ["step,value", "1,0.1"]
 
 
+@pytest.mark.slow
 def test_a_wandb_logger_gets_the_figures_and_table_offline(tmp_path):
     import os
     import subprocess

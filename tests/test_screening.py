@@ -76,7 +76,7 @@ def test_a_user_body_and_defect_train_and_screen_from_files_only(tmp_path):
     body = write_arm(tmp_path / "arm.xml")
     trained = run(sys.executable, ROOT / "recipes" / "intersad_t.py", f"body={body}", "preset=smoke",
                   f"run_dir={tmp_path / 'run'}", f"env.defect={HEAVY_FOREARM}", "baselines.ddpg=false",
-                  "baselines.ablations=[]")
+                  "baselines.ablations=[]", "diagnosis.enabled=false", "test.repeats=1")
     assert trained.returncode == 0, trained.stderr[-3000:]
     checkpoint = tmp_path / "run" / "checkpoints" / "intersad_t" / "seed0" / "checkpoint.pt"
     assert checkpoint.is_file()

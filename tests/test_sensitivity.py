@@ -102,6 +102,7 @@ def test_proxy_refuses_an_empty_fleet_or_no_kind():
         PerturbationRanges(gear=(1.2, 0.8))
 
 
+@pytest.mark.slow
 def test_the_proxy_calibration_finds_the_width_of_the_target_median():
     assert widened("damping", 1) == (0.5, 2.0) and widened("damping", 2) == (0.25, 4.0)
     assert width_at(0.7, {1: 0.6, 4: 0.8}) == 2.0  # halfway on a log scale between 1 and 4
@@ -116,6 +117,7 @@ def test_the_proxy_calibration_finds_the_width_of_the_target_median():
     assert radius["4.0"][0] > radius["1.0"][0]  # wider perturbations are easier to see
 
 
+@pytest.mark.slow
 def test_calibrate_proxy_reads_a_body_file_and_leaves_out_a_kind_it_lacks(tmp_path):
     from tests.test_screening import write_arm
 

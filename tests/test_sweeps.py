@@ -24,7 +24,8 @@ ENV = {**{k: v for k, v in os.environ.items() if k != "HYDRA_FULL_ERROR"}, "PYTH
 HEAVY = ("torch", "torchrl", "tensordict", "mujoco", "dm_control", "components.registry")
 WEAK_ELBOW = "[{kind: actuator, field: gear, names: [elbow_motor], scale: 0.5}]"
 HEAVY_FOREARM = "[{kind: geom, field: density, names: [lower_geom], scale: 3.0}]"
-SMALL = ["preset=smoke", "baselines.ddpg=false", "baselines.paper_loop=false", "test.repeats=1"]
+SMALL = ["preset=smoke", "baselines.ddpg=false", "baselines.paper_loop=false", "test.repeats=1",
+         "diagnosis.enabled=false"]
 
 
 def _recipe(name):

@@ -18,6 +18,7 @@ def small_proxy(seed=3):
                             detectors={"iforest": IForest()}, surrogates={"iforest": BatchIForest()})
 
 
+@pytest.mark.slow
 def test_a_pool_of_processes_scores_every_candidate_as_this_process_does_in_order():
     proxy = small_proxy()
     serial = [proxy(OpenLoopSequence(a)) for a in BATCH]
@@ -40,6 +41,7 @@ def test_a_local_ray_instance_scores_every_candidate_as_this_process_does():
     assert not ray.is_initialized()  # the instance it started is shut down with it
 
 
+@pytest.mark.slow
 def test_a_search_scored_by_workers_is_the_serial_search():
     proxy, validator = small_proxy(), small_proxy(seed=1_000_003)
     schedule = SearchSchedule(initial=4, generations=2, population=3, elites=2, finalists=2)
