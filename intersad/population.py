@@ -116,8 +116,7 @@ class PopulationFleet(EnvBase):
         obs, reward, unstable = (x.unflatten(0, (K, B)) for x in step_backend(self._sim, action.flatten(0, 1)))
         # what a member draws, it draws from its own generators, in the order it draws them alone
         for k, m in enumerate(self.members):
-            if m.reward_anomaly is not None:
-                reward[k] = m.observe_reward(reward[k])
+            reward[k] = m.observe_reward(reward[k])  # as received: each member's reward anomaly, if any
         self._steps += 1
         self._unstable |= unstable
         obs = torch.stack([m.observe(o) for m, o in zip(self.members, obs)])

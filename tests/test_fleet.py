@@ -291,6 +291,17 @@ def _draws(env, resets=4):
     return [env.reset()[keys.SYSTEM_INDEX].tolist() for _ in range(resets)]
 
 
+def test_choose_anomalous_takes_every_ratio_from_none_to_all_and_refuses_beyond():
+    assert not choose_anomalous(7, 0.0).any() and choose_anomalous(7, 1.0).all()
+    assert choose_anomalous(1, 0.5).sum() == 1 and choose_anomalous(3, 0.5, seed=1).sum() == 2  # half up
+    for ratio in (-1e-9, 1.0 + 1e-9):
+        with pytest.raises(ValueError, match="ratio"):
+            choose_anomalous(7, ratio)
+    with pytest.raises(ValueError, match="num_systems"):
+        choose_anomalous(0, 0.5)
+    assert choose_anomalous(1, 0.0).shape == (1,)
+
+
 def test_systems_env_defaults_are_the_documented_ones():
     """Actions in [-1, 1], T = 10, no noise, seed 0 (the subclass's randomness seeded too)."""
     env, explicit = _Toy(num_probe=2), _Toy(num_probe=2, action_low=-1.0, action_high=1.0, horizon=10,
@@ -592,3 +603,17 @@ def test_a_paired_fleet_starts_systems_of_one_pair_index_alike_and_each_reset_af
                               unpaired.physics_state()[3:, unpaired.layout.qpos])
     with pytest.raises(ValueError, match="paired=0"):
         FleetEnv(CHEETAH, systems, paired=0)
+    one = FleetEnv(CHEETAH, systems, paired=1, reset=reset, seed=0)  # every system from one draw
+    one.reset()
+    assert np.unique(one.physics_state()[:, one.layout.qpos], axis=0).shape[0] == 1
+
+
+def test_a_paired_paper_reset_starts_each_system_near_its_own_nominal_pose():
+    """The shared draws are offsets, added to each system's nominal pose: ant's free joint starts at its
+    nominal height and orientation, not at the offset alone."""
+    ant = BODIES["ant"]
+    fleet = FleetEnv(ant, [None] * 4, paired=2, seed=0)
+    fleet.reset()
+    qpos = fleet.physics_state()[:, fleet.layout.qpos]
+    qpos0 = fleet.models[0].qpos0
+    assert qpos0[2] > 0.1 and np.abs(qpos - qpos0).max() <= 0.1 + 1e-12  # paper: within U(-0.1, 0.1) of nominal

@@ -232,6 +232,20 @@ def test_logs_every_log_every_and_checkpoints_every_checkpoint_every_and_at_the_
     assert saved == [9]  # checkpoint_every=0: only the end
 
 
+def test_a_loop_logs_the_time_of_its_own_phases_only():
+    """torchrl's timers are process-wide: a loop without SEN, run after one with it, logs no SEN time
+    (the earlier loop's timer is still registered, erased to 0)."""
+    env, policy, model_loss, sen = _parts()
+    train(env=env, policy=policy, model_loss=model_loss, sen_loss=sen, logger=_Recorder(), progress=False,
+          schedule=TrainSchedule(iterations=3, warmup=1, checkpoint_every=0, log_every=1))
+    env, policy, model_loss, _ = _parts()
+    logger = _Recorder()
+    train(env=env, policy=policy, model_loss=model_loss, sen_loss=None, logger=logger, progress=False,
+          schedule=TrainSchedule(iterations=2, warmup=0, checkpoint_every=0, log_every=1))
+    logged = {key for key, _ in logger.logged}
+    assert "InterSAD/time/model" in logged and not [k for k in logged if k.endswith("/time/sen")]
+
+
 def test_the_warmup_runs_sen_forward_only_where_it_logs_and_log_every_0_logs_nothing():
     env, policy, model_loss, sen = _parts()
     calls, logger = [], _Recorder()
