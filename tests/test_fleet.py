@@ -560,6 +560,21 @@ def test_shard_factories_split_the_probing_slots():
         registry.make_fleet("cheetah", num_systems=6, num_probe=1, seed=0).shard_factories(2)
 
 
+def test_a_new_fleet_hands_freed_memory_back_to_the_os_where_libc_can():
+    from intersad.backends import _release_freed_memory
+
+    calls = []
+
+    class Libc:
+        def malloc_trim(self, pad):
+            calls.append(pad)
+
+    _release_freed_memory(Libc())
+    _release_freed_memory(object())  # a libc without malloc_trim (not glibc): nothing to do, no error
+    _release_freed_memory(None)  # no libc at all (not Linux)
+    assert calls == [0]
+
+
 @pytest.mark.skipif(not sys.platform.startswith("linux"), reason="reads /proc; the fix is glibc's malloc_trim")
 def test_fleets_built_one_after_another_do_not_pile_up_memory():
     """An evaluation builds a test fleet per repeat: what a freed fleet held must come back (glibc
