@@ -250,14 +250,21 @@ def _dry_build(part: str, value) -> str | None:
         return None  # user simulators load model files, reward anomalies need a fleet: built with their fleet
     if isinstance(value, (DictConfig, ListConfig)):
         value = OmegaConf.to_container(value, resolve=True)
-    return _dry_built(part, json.dumps(value, sort_keys=True))
+    try:
+        as_json = json.dumps(value, sort_keys=True)
+    except TypeError:  # a value of Python objects (not a config's): built every time
+        return _dry_built_value(part, value)
+    return _dry_built(part, as_json)
 
 
 @functools.lru_cache(maxsize=256)
-def _dry_built(part: str, value: str) -> str | None:
-    """``_dry_build`` of a value (as JSON), once per process: a config is checked again and again (every
+def _dry_built(part: str, as_json: str) -> str | None:
+    """``_dry_build`` of a config value, once per process: a config is checked again and again (every
     job of a sweep, each ``validate`` of a test), a detector's fit costs ~0.2 s."""
-    value = json.loads(value)
+    return _dry_built_value(part, json.loads(as_json))
+
+
+def _dry_built_value(part: str, value) -> str | None:
     state = np.random.get_state()
     try:
         with torch.random.fork_rng():

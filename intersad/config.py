@@ -477,14 +477,15 @@ def _check_overrides(directory: Path, config_name: str, argv: list[str], whole: 
         base = composed([o.input_line for o in overrides if o.key_or_group in groups])
     except Exception as e:  # ConfigCompositionException and the like: name the first override that fails
         raise ConfigError(_first_failing(composed, lines, e)) from e
+    plain = OmegaConf.to_container(base, resolve=False)  # once: every override is looked up in it
     for o in overrides:
         key = o.key_or_group
         if key in groups or o.is_delete():
             continue
         inside_whole, adds = any(key.startswith(k + ".") for k in whole), o.is_add() or o.is_force_add()
-        node = _node(base, key)
+        node = _node(plain, key)
         if node is _MISSING and not (adds and inside_whole):
-            close = difflib.get_close_matches(key, _paths(base), n=1, cutoff=0.6)
+            close = difflib.get_close_matches(key, _paths(plain), n=1, cutoff=0.6)
             owner = next((k for k in whole if key.startswith(k + ".")), None)
             hint = (f" (did you mean {close[0]}?)" if close else "") + (
                 f"; {owner} is a mapping of your own: +{o.input_line.lstrip('+')} adds the key" if owner else "")
@@ -498,10 +499,10 @@ def _check_overrides(directory: Path, config_name: str, argv: list[str], whole: 
         raise ConfigError(_first_failing(composed, lines, e)) from e
 
 
-def _node(cfg: DictConfig, key: str):
-    """The value at dotted ``key``, unresolved (a ``???`` or an interpolation as written), or
-    ``_MISSING`` if the config has no such key."""
-    node = OmegaConf.to_container(cfg, resolve=False)
+def _node(cfg: dict, key: str):
+    """The value at dotted ``key`` of ``cfg`` (a config as ``OmegaConf.to_container(resolve=False)``
+    gives it: a ``???`` or an interpolation as written), or ``_MISSING`` if there is no such key."""
+    node = cfg
     for part in key.split("."):
         if isinstance(node, dict) and part in node:
             node = node[part]
@@ -512,9 +513,7 @@ def _node(cfg: DictConfig, key: str):
     return node
 
 
-def _paths(cfg, prefix: str = "") -> list[str]:
-    if isinstance(cfg, DictConfig):
-        cfg = OmegaConf.to_container(cfg, resolve=False)
+def _paths(cfg, prefix: str = "") -> list[str]:  # every dotted key of a container's mappings
     out = []
     if isinstance(cfg, dict):
         for k, v in cfg.items():
