@@ -5,11 +5,12 @@ own tests (a mutation run, tests/mutation.py, would run them without effect for 
 """
 
 import json
-import subprocess
 import sys
 from pathlib import Path
 
 import pytest
+
+from tests.scripts import run_command
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -17,9 +18,9 @@ ROOT = Path(__file__).resolve().parents[1]
 @pytest.mark.slow
 def test_the_fleet_benchmark_prints_its_json_last():
     """benchmarks/fleet_step.py at a tiny size: the last line carries every key docs/performance.md names."""
-    out = subprocess.run([sys.executable, "benchmarks/fleet_step.py", "--systems", "8", "--steps", "12",
+    out = run_command([sys.executable, "benchmarks/fleet_step.py", "--systems", "8", "--steps", "12",
                           "--reference-steps", "3", "--rounds", "2"],
-                         cwd=ROOT, capture_output=True, text=True, check=True)
+                      cwd=ROOT, check=True)
     result = json.loads(out.stdout.strip().splitlines()[-1])
     for key in ("fast_steps_per_s", "reference_steps_per_s", "raw_mujoco_steps_per_s", "build_1000_s"):
         assert result[key] > 0, key
@@ -33,14 +34,14 @@ def test_the_training_speed_benchmark_prints_its_json_last():
     refused."""
     run = [sys.executable, "benchmarks/train_step.py", "--k", "1", "2", "--rounds", "1", "--warmup-iterations", "20",
            "--sen-iterations", "20", "--skip", "10", "--floor-iterations", "5"]
-    out = subprocess.run(run, cwd=ROOT, capture_output=True, text=True, check=True)
+    out = run_command(run, cwd=ROOT, check=True)
     result = json.loads(out.stdout.strip().splitlines()[-1])
     assert result["body"] == "cheetah" and set(result["k"]) == {"1", "2"} and result["extrapolated"]
     for k, r in result["k"].items():
         assert r["iterations_per_s"] == pytest.approx(int(k) * 4500 / r["full_training_s"])
         assert 0 < r["floor_training_s"] < r["full_training_s"]
         assert set(r["floor_ms"]) == {"collect", "model", "sen", "sen_forward"}
-    bad = subprocess.run([*run[:-6], "--skip", "5"], cwd=ROOT, capture_output=True, text=True)
+    bad = run_command([*run[:-6], "--skip", "5"], cwd=ROOT)
     assert bad.returncode == 2 and "--skip=5 must be a multiple of train.log_every=10" in bad.stderr
 
 
@@ -50,8 +51,8 @@ def test_the_search_benchmark_prints_its_json_last():
     correlations and a search's wall time; fewer than 3 sequences refused."""
     small = ["proxy.num_normal=40", "proxy.per_group=8", "proxy.draws=1", "proxy.validation=1", "search.initial=3",
              "search.generations=1", "search.population=2", "search.elites=1", "search.finalists=1", "workers=1"]
-    out = subprocess.run([sys.executable, "benchmarks/search_step.py", "--sequences", "3", *small],
-                         cwd=ROOT, capture_output=True, text=True, check=True)
+    out = run_command([sys.executable, "benchmarks/search_step.py", "--sequences", "3", *small],
+                      cwd=ROOT, check=True)
     result = json.loads(out.stdout.strip().splitlines()[-1])
     assert result["body"] == "cheetah" and result["sequences"] == 3 and result["workers"] == 1
     assert set(result["candidate_s"]) == {"sklearn", "fast"} and min(result["candidate_s"].values()) > 0
@@ -59,16 +60,15 @@ def test_the_search_benchmark_prints_its_json_last():
                                               rel=0.01)
     assert -1 <= result["rank_correlation"] <= 1 and -1 <= result["rank_correlation_reseeded"] <= 1
     assert result["regret"] >= 0 and result["search_s"] > 0
-    bad = subprocess.run([sys.executable, "benchmarks/search_step.py", "--sequences", "2"], cwd=ROOT,
-                         capture_output=True, text=True)
+    bad = run_command([sys.executable, "benchmarks/search_step.py", "--sequences", "2"], cwd=ROOT)
     assert bad.returncode == 2 and "--sequences 2" in bad.stderr
 
 
 @pytest.mark.slow
 def test_the_diagnosis_benchmark_prints_its_json_last():
     """benchmarks/diagnosis.py at a tiny size: a row per shipped defect of the body, the summary's shares."""
-    out = subprocess.run([sys.executable, "benchmarks/diagnosis.py", "--body", "hopper", "--systems", "40", "--small"],
-                         cwd=ROOT, capture_output=True, text=True, check=True)
+    out = run_command([sys.executable, "benchmarks/diagnosis.py", "--body", "hopper", "--systems", "40", "--small"],
+                      cwd=ROOT, check=True)
     result = json.loads(out.stdout.strip().splitlines()[-1])
     assert [r["defect"] for r in result["rows"]][:2] == ["thick_hopper", "weak_hip_knee_hopper"]
     assert len(result["rows"]) == 8 and {r["set"] for r in result["rows"]} == {"thick", "unseen", "single_part"}
@@ -77,6 +77,6 @@ def test_the_diagnosis_benchmark_prints_its_json_last():
         assert 0 <= summary[key] <= 1, key
     assert summary["group_top1"] <= summary["group_top3"] and summary["defects"] == 8
     assert summary["build_seconds_max"] > 0 and summary["screen_and_diagnose_seconds_max"] > 0
-    bad = subprocess.run([sys.executable, "benchmarks/diagnosis.py", "--body", "hopper", "--systems", "10"],
-                         cwd=ROOT, capture_output=True, text=True)
+    bad = run_command([sys.executable, "benchmarks/diagnosis.py", "--body", "hopper", "--systems", "10"],
+                      cwd=ROOT)
     assert bad.returncode == 2 and "--systems=10: needs >= 20" in bad.stderr

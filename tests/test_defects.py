@@ -24,6 +24,7 @@ from intersad.defect_edits import (
     joint_stiffness,
 )
 from intersad.fleet import FleetEnv
+from tests.scripts import run_command
 
 CHEETAH_CAPSULES = ["torso", "head", "bthigh", "bshin", "bfoot", "fthigh", "fshin", "ffoot"]
 
@@ -321,7 +322,6 @@ def test_unseen_defect_on_the_wrong_body_names_it():
 def test_calibration_script_prints_its_json_last():
     """benchmarks/calibrate_defects.py at a tiny size, on a shipped defect and on a candidate."""
     import json
-    import subprocess
     import sys
     from pathlib import Path
 
@@ -329,8 +329,8 @@ def test_calibration_script_prints_its_json_last():
     candidate = json.dumps([{"kind": "actuator", "field": "gear", "names": ["bthigh"], "scale": 0.5}])
     for args, feature in ((["--defects", "heavy_torso_cheetah"], "response"),
                           (["--body", "cheetah", "--defect", candidate, "--feature", "state"], "state")):
-        out = subprocess.run([sys.executable, "benchmarks/calibrate_defects.py", *args, "--sequences", "2",
-                              "--systems", "40"], cwd=root, capture_output=True, text=True, check=True)
+        out = run_command([sys.executable, "benchmarks/calibrate_defects.py", *args, "--sequences", "2",
+                           "--systems", "40"], cwd=root, check=True)
         result = json.loads(out.stdout.strip().splitlines()[-1])
         (row,) = result["defects"].values()
         assert result["sequences"] == 2 and len(row["roc_auc"]) == 2 and row["body"] == "cheetah"

@@ -2,6 +2,7 @@
 
 import importlib.util
 import json
+import shutil
 import subprocess
 import sys
 from pathlib import Path
@@ -10,6 +11,7 @@ import pytest
 from hydra import compose, initialize_config_dir
 
 from intersad.sweep import Task, run_sweep
+from tests.scripts import run_command
 
 ROOT = Path(__file__).resolve().parents[1]
 RECIPE = ["preset=smoke", "test.repeats=1"]  # what every task passes to intersad_t.py
@@ -25,8 +27,8 @@ def figures_module():
 
 
 def make_figure(run_dir: Path, *extra) -> subprocess.CompletedProcess:
-    return subprocess.run([sys.executable, str(ROOT / "recipes" / "figures.py"), *TINY, f"run_dir={run_dir}", *extra],
-                          capture_output=True, text=True, timeout=900, cwd=ROOT)
+    return run_command([sys.executable, str(ROOT / "recipes" / "figures.py"), *TINY, f"run_dir={run_dir}", *extra],
+                       timeout=900, cwd=ROOT)
 
 
 @pytest.mark.slow
@@ -44,6 +46,8 @@ def test_a_sweep_assembles_its_runs_and_a_killed_task_reruns_alone(tmp_path):
         assert all(mine[m]["roc_auc_mean"] == e["roc_auc_mean"] for m, e in results["methods"].items())
 
     # the same sweep, T2 killed in the middle of its probe search (SIGKILL), then the same command again
+    # (T1 done already: copied, so that only T2 runs again)
+    shutil.copytree(tmp_path / "whole" / "tasks" / "T1", tmp_path / "killed" / "tasks" / "T1")
     module = figures_module()
     with initialize_config_dir(str(ROOT / "recipes" / "config" / "figures"), version_base=None):
         cfg = compose("config", overrides=[o for o in TINY if o != "progress=false"] + ["run_dir=/x"])
@@ -57,6 +61,7 @@ def test_a_sweep_assembles_its_runs_and_a_killed_task_reruns_alone(tmp_path):
     rerun = json.loads((tmp_path / "killed" / "rq5_T.json").read_text())
     assert rerun["points"] == figure["points"]  # as if it had never been killed
     assert (tmp_path / "killed" / "tasks" / "T2.log").read_text().count("results: ") == 1
+    assert not (tmp_path / "killed" / "tasks" / "T1.log").exists()  # a task done is not run again
 
 
 @pytest.mark.slow

@@ -4,13 +4,13 @@
 import csv
 import doctest
 import re
-import subprocess
 import sys
 from pathlib import Path
 
 import pytest
 
 import intersad
+from tests.scripts import run_command
 
 ROOT = Path(__file__).resolve().parents[1]
 INTERSAD = Path(sys.executable).with_name("intersad")  # the console script pyproject.toml declares
@@ -18,7 +18,7 @@ METRICS = re.compile(r"roc_auc=(\d\.\d{3}) ap=(\d\.\d{3}) precision_at_n=(\d\.\d
 
 
 def run(*args, timeout=300):
-    return subprocess.run([str(a) for a in args], capture_output=True, text=True, timeout=timeout, cwd=ROOT)
+    return run_command([str(a) for a in args], timeout=timeout, cwd=ROOT)
 
 
 def test_import_intersad_imports_neither_torch_nor_mujoco():

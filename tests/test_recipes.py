@@ -20,6 +20,7 @@ from intersad.checkpoint import BodyMismatchError, Checkpointer, load_checkpoint
 from intersad.losses import ReconstructionLoss, SENLoss
 from intersad.replay import make_trajectory_buffer
 from intersad.training import TrainSchedule, train
+from tests.scripts import run_command
 
 ROOT = Path(__file__).resolve().parents[1]
 T_METHODS = {"InterSAD-T", "RS-selected", "RS-iForest", "RS-LOF", "RS-OCSVM", "DDPG-iForest",
@@ -31,8 +32,8 @@ SUMMARY = {"roc_auc_mean", "roc_auc_std", "ap_mean", "ap_std"}
 
 def run_recipe(name, *overrides, timeout=240):
     env = {**os.environ, "PYTHONWARNINGS": "ignore"}
-    proc = subprocess.run([sys.executable, str(ROOT / "recipes" / name), *overrides], capture_output=True,
-                          text=True, timeout=timeout, cwd=ROOT, env=env)
+    proc = run_command([sys.executable, str(ROOT / "recipes" / name), *overrides],
+                       timeout=timeout, cwd=ROOT, env=env)
     assert proc.returncode == 0, proc.stderr[-3000:]
     return proc
 
@@ -81,10 +82,9 @@ def test_intersad_t_smoke(tmp_path):
     assert (tmp_path / "roc.png").stat().st_size > 0
     assert (tmp_path / "checkpoints" / "intersad_t" / "seed0" / "checkpoint.pt").exists()
     # the checkpoint scores a new fleet without retraining
-    score = subprocess.run([sys.executable, str(ROOT / "recipes" / "score.py"),
-                            str(tmp_path / "checkpoints" / "intersad_t" / "seed0" / "checkpoint.pt"),
-                            "--systems", "60"],
-                           capture_output=True, text=True, timeout=120, cwd=ROOT)
+    score = run_command([sys.executable, str(ROOT / "recipes" / "score.py"),
+                         str(tmp_path / "checkpoints" / "intersad_t" / "seed0" / "checkpoint.pt"), "--systems", "60"],
+                        timeout=120, cwd=ROOT)
     assert score.returncode == 0, score.stderr[-2000:]
     assert "roc_auc=" in score.stdout
 
@@ -275,17 +275,16 @@ def test_test_defects_give_one_table_each(tmp_path):
 
 @pytest.mark.slow
 def test_a_test_defect_the_body_lacks_is_refused_before_training(tmp_path):
-    proc = subprocess.run([sys.executable, str(ROOT / "recipes" / "intersad_t.py"), "preset=smoke",
-                           f"run_dir={tmp_path}",
-                           "test.defects=[thick_cheetah,damped_knees_walker]"], capture_output=True, text=True,
-                          timeout=120, cwd=ROOT)
+    proc = run_command([sys.executable, str(ROOT / "recipes" / "intersad_t.py"), "preset=smoke",
+                        f"run_dir={tmp_path}", "test.defects=[thick_cheetah,damped_knees_walker]"],
+                       timeout=120, cwd=ROOT)
     assert proc.returncode != 0 and "no joint named" in proc.stderr, proc.stderr[-2000:]
     assert not (tmp_path / "checkpoints").exists()
 
 
 def test_a_feature_the_searched_probe_cannot_give_is_refused_before_training(tmp_path):
-    proc = subprocess.run([sys.executable, str(ROOT / "recipes" / "intersad_t.py"), "preset=smoke",
-                           f"run_dir={tmp_path}", "test.feature=embedding"], capture_output=True, text=True,
-                          timeout=120, cwd=ROOT)
+    proc = run_command([sys.executable, str(ROOT / "recipes" / "intersad_t.py"), "preset=smoke",
+                        f"run_dir={tmp_path}", "test.feature=embedding"],
+                       timeout=120, cwd=ROOT)
     assert proc.returncode == 2 and "test.feature=embedding: must be one of" in proc.stderr, proc.stderr[-2000:]
     assert not (tmp_path / "checkpoints").exists()

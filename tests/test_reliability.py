@@ -21,6 +21,7 @@ from components import registry
 from intersad.checkpoint import CheckpointError, load_checkpoint
 from intersad.config import ConfigError, validate
 from intersad.run import config_changes
+from tests.scripts import run_command
 
 ROOT = Path(__file__).resolve().parents[1]
 ENV = {**os.environ, "PYTHONWARNINGS": "ignore"}
@@ -198,8 +199,8 @@ def test_a_truncated_or_foreign_checkpoint_is_one_line_naming_the_path(tmp_path)
         load_checkpoint(bad)
     with pytest.raises(CheckpointError, match="no checkpoint file"):
         load_checkpoint(tmp_path / "missing.pt")
-    proc = subprocess.run([sys.executable, str(ROOT / "recipes" / "score.py"), str(bad)], capture_output=True,
-                          text=True, cwd=ROOT, env=ENV, timeout=120)
+    proc = run_command([sys.executable, str(ROOT / "recipes" / "score.py"), str(bad)],
+                       cwd=ROOT, env=ENV, timeout=120)
     assert proc.returncode == 2 and proc.stderr.strip().splitlines()[-1].startswith(f"error: {bad}: not an InterSAD")
 
 

@@ -2,7 +2,6 @@
 
 import ast
 import csv
-import subprocess
 import sys
 from pathlib import Path
 
@@ -13,6 +12,7 @@ from components import registry
 from components.cli import load_fleet
 from intersad.config import body_files
 from intersad.screening import ranks
+from tests.scripts import run_command
 
 ROOT = Path(__file__).resolve().parents[1]
 INTERSAD = Path(sys.executable).with_name("intersad")  # the console script pyproject.toml declares
@@ -46,7 +46,7 @@ def write_arm(path: Path, density: float = 1000.0, extra: str = "") -> Path:
 
 
 def run(*args, timeout=600):
-    proc = subprocess.run([str(a) for a in args], capture_output=True, text=True, timeout=timeout, cwd=ROOT)
+    proc = run_command([str(a) for a in args], timeout=timeout, cwd=ROOT)
     return proc
 
 

@@ -2,7 +2,6 @@
 
 import json
 import pickle
-import subprocess
 import sys
 from pathlib import Path
 
@@ -17,6 +16,7 @@ from components.bodies import CHEETAH
 from components.detectors import LOF, BatchIForest, IForest
 from intersad.probes import OpenLoopSequence, SharedRandomSequence
 from intersad.sensitivity import PartSensitivity, PerturbationRanges, SensitivityProxy, body_parts, random_perturbation
+from tests.scripts import run_command
 
 ROOT = Path(__file__).resolve().parents[1]
 
@@ -107,9 +107,8 @@ def test_the_proxy_calibration_finds_the_width_of_the_target_median():
     assert widened("damping", 1) == (0.5, 2.0) and widened("damping", 2) == (0.25, 4.0)
     assert width_at(0.7, {1: 0.6, 4: 0.8}) == 2.0  # halfway on a log scale between 1 and 4
     assert width_at(0.7, {1: 0.8, 2: 0.9}) is None  # nothing brackets it
-    out = subprocess.run([sys.executable, "benchmarks/calibrate_proxy.py", "--body", "cheetah", "--widths", "1", "4",
-                          "--sequences", "1"], capture_output=True, text=True, timeout=300,
-                         cwd=ROOT)
+    out = run_command([sys.executable, "benchmarks/calibrate_proxy.py", "--body", "cheetah", "--widths", "1", "4",
+                       "--sequences", "1"], timeout=300, cwd=ROOT)
     assert out.returncode == 0, out.stderr[-2000:]
     result = json.loads(out.stdout.strip().splitlines()[-1])
     assert set(result["kinds"]) == {"radius", "density", "gear", "damping"}
@@ -125,16 +124,16 @@ def test_calibrate_proxy_reads_a_body_file_and_leaves_out_a_kind_it_lacks(tmp_pa
     arm.write_text(arm.read_text().replace('damping="0.1"', 'damping="0"'))  # no damped joint
     args = [sys.executable, "benchmarks/calibrate_proxy.py", "--body", str(arm), "--widths", "1", "4",
             "--sequences", "1", "--num-normal", "45", "--per-group", "5"]
-    refused = subprocess.run(args, capture_output=True, text=True, timeout=300, cwd=ROOT)
+    refused = run_command(args, timeout=300, cwd=ROOT)
     assert refused.returncode == 2 and "--obs-noise is needed" in refused.stderr
-    out = subprocess.run(args + ["--obs-noise", "0.01"], capture_output=True, text=True, timeout=300, cwd=ROOT)
+    out = run_command(args + ["--obs-noise", "0.01"], timeout=300, cwd=ROOT)
     assert out.returncode == 0, out.stderr[-2000:]
     assert "damping  the body has no element of this kind" in out.stdout
     result = json.loads(out.stdout.strip().splitlines()[-1])
     assert set(result["kinds"]) == {"radius", "density", "gear"}
     assert all(len(v) == 1 for r in result["kinds"].values() for v in r["widths"].values())
-    missing = subprocess.run(args[:3] + [str(tmp_path / "none.xml"), "--obs-noise", "0.01"], capture_output=True,
-                             text=True, timeout=300, cwd=ROOT)
+    missing = run_command(args[:3] + [str(tmp_path / "none.xml"), "--obs-noise", "0.01"],
+                          timeout=300, cwd=ROOT)
     assert missing.returncode == 2 and "none.xml" in missing.stderr
 
 

@@ -17,6 +17,7 @@ from intersad.compare import compare, differences, plot, sections
 from intersad.config import ConfigError, validate
 from intersad.run import config_changes, run_signature, training_view
 from intersad.sensitivity import KINDS
+from tests.scripts import run_command
 from tests.test_screening import write_arm
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -174,7 +175,7 @@ def test_calibration_says_where_to_look_when_no_width_brackets_the_target():
 
 
 def _run(*args, timeout=400):
-    return subprocess.run([str(a) for a in args], capture_output=True, text=True, cwd=ROOT, env=ENV, timeout=timeout)
+    return run_command([str(a) for a in args], cwd=ROOT, env=ENV, timeout=timeout)
 
 
 @pytest.mark.slow
