@@ -3,7 +3,9 @@
 Kinds: ``"response"`` the states the probe's T actions led to, s_1..s_T, flattened;
 ``"state"`` the observed states s_0..s_{T-1} flattened (the paper's); ``"trajectory"`` the
 (s_t, a_t) pairs flattened (the paper's tau, as the authors' code scored it); ``"embedding"`` the
-encoder's output flattened (RQ4); ``"reward"`` the T rewards (InterSAD-R). "response" is "state"
+encoder's output flattened (RQ4); ``"reward"`` the T rewards (InterSAD-R); ``"reward_deviation"``
+the T rewards less the system's own median reward over the probe (a probe that holds a system at
+one response level leaves a faked or miscalibrated step as the only deviation). "response" is "state"
 one step later: it drops s_0, on which no action has acted yet (it carries the reset spread and
 the noise), and adds s_T, the response to the last action, which "state" never sees.
 ``final_state=True`` appends s_T to "state" and "trajectory".
@@ -18,7 +20,7 @@ from tensordict import TensorDictBase
 
 from intersad import keys
 
-FEATURE_KINDS = ("response", "state", "trajectory", "embedding", "reward")
+FEATURE_KINDS = ("response", "state", "trajectory", "embedding", "reward", "reward_deviation")
 
 
 def features(
@@ -47,8 +49,10 @@ def features(
         with torch.no_grad():
             out = encoder(td.select(*encoder.in_keys))
         parts = [out.get(embedding_key)]
-    elif kind == "reward":
-        parts = [td.get((keys.NEXT, keys.REWARD))]
+    elif kind in ("reward", "reward_deviation"):
+        reward = td.get((keys.NEXT, keys.REWARD)).reshape(N, -1)
+        # the lower median of an even count: an actual reward, so a page at the typical level deviates by 0
+        parts = [reward - reward.median(dim=1, keepdim=True).values if kind == "reward_deviation" else reward]
     elif kind == "response":
         parts = [td.get((keys.NEXT, keys.OBS))]
     else:

@@ -113,7 +113,7 @@ def main(argv=None) -> dict:
     method = checkpoint_method({**state, "config": config}, detector)
     if method.feature == "embedding" and method.encoder is None:
         parser.error(f"--feature={method.feature}: this checkpoint's probe has no encoder (a searched probe); "
-                     f"use response, state, trajectory or reward")
+                     f"use response, state, trajectory, reward or reward_deviation")
     try:
         fleet = registry.make_systems(config["env"], num_systems=args.systems, anomaly_ratio=ratio, seed=args.seed,
                                       strength=config.get("anomaly", {}).get("strengths", [None])[0])

@@ -80,3 +80,17 @@ def test_the_diagnosis_benchmark_prints_its_json_last():
     bad = run_command([sys.executable, "benchmarks/diagnosis.py", "--body", "hopper", "--systems", "10"],
                       cwd=ROOT)
     assert bad.returncode == 2 and "--systems=10: needs >= 20" in bad.stderr
+
+
+@pytest.mark.slow
+def test_the_users_ceiling_benchmark_prints_its_json_last():
+    """benchmarks/users_ceiling.py at a small size: a row per oracle probe; the blank-page probe catches
+    the click-inflaters alone, a mid-band one both kinds; too small a fleet refused."""
+    out = run_command([sys.executable, "benchmarks/users_ceiling.py", "--systems", "2000", "--fleets", "1",
+                       "--ratios", "0.015"], cwd=ROOT, check=True)
+    rows = {r["probe"]: r for r in json.loads(out.stdout.strip().splitlines()[-1])["rows"]}
+    assert set(rows) == {"no clicks", "band 1", "band 2", "half and half"}
+    assert all(0 <= r[k] <= 1 for r in rows.values() for k in ("roc_auc", "ap", "precision_at_n"))
+    assert rows["band 1"]["roc_auc"] > 0.95 > rows["no clicks"]["roc_auc"]  # a deflater shows only on a clicked page
+    bad = run_command([sys.executable, "benchmarks/users_ceiling.py", "--systems", "100"], cwd=ROOT)
+    assert bad.returncode == 2 and "--systems=100: needs >= 200" in bad.stderr

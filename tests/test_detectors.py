@@ -154,6 +154,22 @@ def test_feature_kinds():
         features(td, "labels")
 
 
+def test_reward_deviation_is_each_reward_less_the_system_s_own_median():
+    td = fleet_rollout()
+    clicks = torch.full((N, T, 1), 2.0)
+    clicks[:, :, 0] += torch.arange(N).unsqueeze(-1)  # each system its own level
+    clicks[3, 1] += 1  # one faked click
+    clicks[4, 0] = 0  # a page apart from the rest: the median is still the typical level
+    td.set((keys.NEXT, keys.REWARD), clicks)
+    deviation = features(td, "reward_deviation")
+    expected = np.zeros((N, T))
+    expected[3, 1], expected[4, 0] = 1, -6
+    np.testing.assert_array_equal(deviation, expected)
+    reward = features(fleet_rollout(), "reward")
+    median = np.sort(reward, axis=1)[:, (T - 1) // 2 : (T - 1) // 2 + 1]  # the lower median of an even count
+    np.testing.assert_allclose(features(fleet_rollout(), "reward_deviation"), reward - median, rtol=1e-6)
+
+
 # ---------------------------------------------------------------------- metrics
 def test_metrics_on_a_known_ranking():
     labels = np.array([0, 0, 1, 0, 1, 0])

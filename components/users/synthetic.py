@@ -102,6 +102,12 @@ class SyntheticUsersEnv(users_env.UsersEnv):
         self.base_preference = self.user_profile @ taste_map.T / math.sqrt(groups) + preference_noise * personal
         self._taste = torch.zeros(self.num_probe, users_env.ACTION_DIM)  # current taste of each slot
 
+    @property
+    def taste(self) -> torch.Tensor:
+        """The current taste ``w_it [num_probe, 27]`` of the user in each slot: hidden from any probe (it
+        observes the state alone); ``benchmarks/users_ceiling.py``'s oracle reads it."""
+        return self._taste.clone()
+
     def _seed_systems(self, seed: int) -> None:
         self._responses = users_env.generator(seed, "synthetic/responses")
 
