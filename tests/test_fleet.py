@@ -300,6 +300,19 @@ def test_choose_anomalous_takes_every_ratio_from_none_to_all_and_refuses_beyond(
     with pytest.raises(ValueError, match="num_systems"):
         choose_anomalous(0, 0.5)
     assert choose_anomalous(1, 0.0).shape == (1,)
+    assert torch.equal(choose_anomalous(50, 0.2), choose_anomalous(50, 0.2, seed=0))  # the default seed is 0
+
+
+def test_slot_state_is_shared_only_in_tensors_of_its_own_shape_and_dtype():
+    fleet = registry.make_fleet("cheetah", num_systems=6, num_probe=3)
+    slots, steps, unstable = fleet.slot_state
+    for name, bad in (("slots", (slots[:2], steps, unstable)), ("steps", (slots, steps.float(), unstable)),
+                      ("unstable", (slots, steps, unstable.long()[:2]))):  # a shape, a dtype, both
+        with pytest.raises(ValueError, match=f"share_slot_state: {name} is"):
+            fleet.share_slot_state(*bad)
+    mine = (slots.clone(), steps.clone(), unstable.clone())
+    fleet.share_slot_state(*mine)
+    assert all(a is b for a, b in zip(fleet.slot_state, mine))
 
 
 def test_systems_env_defaults_are_the_documented_ones():
