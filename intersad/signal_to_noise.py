@@ -33,13 +33,16 @@ class SignalToNoise:
         fleet: normal systems only (a training fleet); one probe runs over its slots (all of them,
             by default).
         feature: the response kind (``intersad.features``; InterSAD-R: ``"reward"``).
+            ``"reward_deviation"`` is read as ``"reward"``: a deviation's median is 0 by construction,
+            and a scale or a bias moves the reward itself.
         seed: the fleet's initial states and noise, the same for every probe scored.
     """
 
     def __init__(self, fleet, *, feature: str = "reward", seed: int = 0):
         if fleet.batch_size[0] < 2:
             raise ValueError(f"SignalToNoise needs a fleet probing at least 2 systems, got {fleet.batch_size[0]}")
-        self.fleet, self.feature, self.seed = fleet, feature, seed
+        self.fleet, self.seed = fleet, seed
+        self.feature = "reward" if feature == "reward_deviation" else feature
 
     def __call__(self, policy) -> float:
         self.fleet.set_seed(self.seed)

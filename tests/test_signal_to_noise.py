@@ -33,6 +33,8 @@ def test_the_score_is_the_median_over_a_robust_spread_per_step():
     spread = np.maximum((q3 - q1) / 1.349, (high - low) / 5.152)
     expected = np.mean(median ** 2 / (spread ** 2 + 1e-12))
     assert SignalToNoise(fleet, seed=5)(seq) == pytest.approx(expected, rel=1e-6)
+    # a deviation from each system's median reads the reward itself (the deviations' median is 0)
+    assert SignalToNoise(fleet, feature="reward_deviation", seed=5)(seq) == pytest.approx(expected, rel=1e-6)
 
 
 @pytest.mark.slow

@@ -58,7 +58,7 @@ test:
   repeats: 5
   seed: 1000
   detector: ocsvm    # InterSAD-R's, on the reward sequence as the authors: a short name, {name: ..., args} or {_target_: ...}
-  feature: reward
+  feature: reward      # reward (the sequence, as the authors) | reward_deviation (less each system's median; per env)
 
 search:              # InterSAD-R (search)'s probe: InterSAD-T's evolution strategy (intersad/probe_search.py)
   initial: 24          # uniform random sequences scored first

@@ -11,6 +11,8 @@ env:
   explore_std: 0.5       # training-probe exploration (InterSAD-R learns what makes users respond)
   anomaly_name: fake_click_ratio
   anomaly_strengths: [0.005, 0.01, 0.015]
+test:
+  feature: reward_deviation  # each page's clicks less the user's median: AP 2-4x the raw clicks' (docs/results.md)
 sen:
   relative_floor: 1.0e-2  # = relative_eps: a page nobody clicks scores 1 (docs/results.md, InterSAD-R)
 train:                    # and a closer reward model than VirtualTaobao's, trained longer
