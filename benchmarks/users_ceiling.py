@@ -29,7 +29,6 @@ from pathlib import Path
 
 import numpy as np
 import torch
-from torchrl.envs.utils import step_mdp
 
 REPO = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(REPO))
@@ -37,6 +36,8 @@ sys.path.insert(0, str(REPO))
 from components.users import make_users  # noqa: E402
 from components.users.synthetic import SyntheticUsersEnv  # noqa: E402
 from intersad import keys  # noqa: E402
+from intersad.evaluation import probe  # noqa: E402
+from intersad.features import features  # noqa: E402
 from intersad.metrics import detection_metrics  # noqa: E402
 
 HORIZON = 10
@@ -46,22 +47,18 @@ PROBES = {"no clicks": [NO_CLICK] * HORIZON, "band 1": [BAND_1] * HORIZON, "band
           "half and half": [NO_CLICK, BAND_1] * (HORIZON // 2)}
 
 
-def oracle_clicks(env: SyntheticUsersEnv, interest: list) -> np.ndarray:
-    """The clicks ``[N, T]`` each user reports when page t holds its interest at ``interest[t]``
-    (``NO_CLICK``: a blank page), reading its current taste."""
-    td, clicks = env.reset(), []
-    for target in interest:
+def oracle(env: SyntheticUsersEnv, interest: list):
+    """A policy holding each user's interest on page t at ``interest[t]`` (``NO_CLICK``: a blank page),
+    reading its current taste."""
+    def policy(td):
+        target = interest[int(td.get(keys.STEP_COUNT)[0])]  # every slot is on the same page
         taste = env.taste
         if target is NO_CLICK:
-            action = torch.zeros_like(taste)
-        else:  # a = lam * sign(w): interest lam * |w|_1 / sqrt(27), lam <= 1 keeps a in [-1, 1]
-            lam = (target * math.sqrt(taste.shape[-1]) / taste.abs().sum(-1, keepdim=True)).clamp(max=1.0)
-            action = lam * taste.sign()
-        td.set(keys.ACTION, action)
-        td = env.step(td)
-        clicks.append(td.get((keys.NEXT, keys.REWARD)).reshape(-1))
-        td = step_mdp(td)
-    return torch.stack(clicks, dim=1).numpy()
+            return td.set(keys.ACTION, torch.zeros_like(taste))
+        # a = lam * sign(w): interest lam * |w|_1 / sqrt(27); lam <= 1 keeps a in [-1, 1]
+        lam = (target * math.sqrt(taste.shape[-1]) / taste.abs().sum(-1, keepdim=True)).clamp(max=1.0)
+        return td.set(keys.ACTION, lam * taste.sign())
+    return policy
 
 
 def stray(clicks: np.ndarray, interest: list) -> np.ndarray:
@@ -89,7 +86,7 @@ def main(argv=None) -> dict:
             per_fleet = []
             for seed in range(1000, 1000 + args.fleets):
                 env = make_users(SyntheticUsersEnv, args.systems, 0.01, ratio, horizon=HORIZON, seed=seed)
-                score = stray(oracle_clicks(env, interest), interest)
+                score = stray(features(probe(env, oracle(env, interest)), "reward"), interest)
                 # integer scores tie a lot: a tie broken at random, as no detector can do better among equals
                 score = score + 1e-6 * np.random.default_rng(seed).random(score.shape)
                 per_fleet.append(detection_metrics(env.labels.numpy(), score))

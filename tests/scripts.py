@@ -71,6 +71,7 @@ def run_script(script, *args, cwd=ROOT, env: dict | None = None, timeout: float 
     """``subprocess.run([sys.executable, script, *args], capture_output=True, text=True, ...)``, forked
     from a process with the heavy imports done; raises ``subprocess.TimeoutExpired`` past ``timeout``."""
     args = [str(a) for a in args]
+    command = [sys.executable, str(script), *args]  # what the result reports, as subprocess's would
     with tempfile.TemporaryDirectory() as tmp:
         out, err = Path(tmp) / "stdout", Path(tmp) / "stderr"
         out.touch(), err.touch()
@@ -81,10 +82,8 @@ def run_script(script, *args, cwd=ROOT, env: dict | None = None, timeout: float 
         if child.is_alive():
             child.kill()
             child.join()
-            raise subprocess.TimeoutExpired([sys.executable, str(script), *args], timeout, out.read_text(),
-                                            err.read_text())
-        return subprocess.CompletedProcess([sys.executable, str(script), *args], child.exitcode, out.read_text(),
-                                           err.read_text())
+            raise subprocess.TimeoutExpired(command, timeout, out.read_text(), err.read_text())
+        return subprocess.CompletedProcess(command, child.exitcode, out.read_text(), err.read_text())
 
 
 def run_command(command, *, cwd=ROOT, env: dict | None = None, timeout: float = 600,
