@@ -1,7 +1,8 @@
 """Open-loop probes: a fixed action sequence every system plays, and the random probes of the baselines.
 
 These are the framework's own probes: the probe search (``intersad/probe_search.py``) returns an
-``OpenLoopSequence``, the random-probing baselines (``intersad/evaluation.py``) play the other two.
+``OpenLoopSequence``, the random-probing baselines (``intersad/evaluation.py``) play the other two;
+``BlankPages`` interleaves pages nobody responds to into a (trained) policy's probe.
 Every probe is a TensorDict module writing ``keys.ACTION``; it must not read the ``keys.SYSTEM``
 sub-tree (labels, system index).
 """
@@ -80,4 +81,32 @@ class PerSystemRandom(TensorDictModuleBase):
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         u = torch.rand(*tensordict.batch_size, self.action_dim, generator=self.generator)
         tensordict.set(keys.ACTION, self.low + (self.high - self.low) * u.to(self.low.device))
+        return tensordict
+
+
+class BlankPages(TensorDictModuleBase):
+    """``policy`` with every ``every``-th step (steps ``every - 1``, ``2 every - 1``, ...) replaced by the
+    action 0: for a user simulator where that page draws no response from anyone (the synthetic
+    users: interest ``<w, 0> = 0``, below the first click's threshold, whatever the noise).
+
+    Why: a faked click up on a page nobody clicks stands out without noise, while a faked click
+    fewer needs a page with clicks to take one from; the policy's pages between keep showing those.
+    The policy is called on every step (a closed-loop policy reads what the blank pages did) and
+    only its action on a blank step is overwritten. Reads ``keys.STEP_COUNT`` beside the policy's
+    inputs; writes what the policy writes.
+    """
+
+    def __init__(self, policy, every: int):
+        super().__init__()
+        if not (isinstance(every, int) and every >= 1):
+            raise ValueError(f"BlankPages: every must be an int >= 1, got {every!r}")
+        self.policy, self.every = policy, every
+        self.in_keys = list(dict.fromkeys([*policy.in_keys, keys.STEP_COUNT]))
+        self.out_keys = list(policy.out_keys)
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        tensordict = self.policy(tensordict)
+        blank = tensordict.get(keys.STEP_COUNT) % self.every == self.every - 1  # [..., 1]
+        action = tensordict.get(keys.ACTION)
+        tensordict.set(keys.ACTION, torch.where(blank, torch.zeros_like(action), action))
         return tensordict

@@ -56,6 +56,7 @@ RULES = {
     "train.explore_std": number(min=0), "train.candidates": integer(min=1), "anomaly.strengths": numbers(min_len=1),
     "model.reward_hidden": integer(min=1), "sen.target": choice("reward", "embedding"),
     "sen.relative_eps": number(min=0, open_min=True), "sen.relative_floor": number(min=0),
+    "test.blank_every": integer(min=0),
     "baselines.random": boolean, "baselines.rra": boolean, "baselines.rra_rounds": integer(min=1),
     "baselines.ablations": subset("sen"), "baselines.search": boolean,
     # deferred: the parts (components/registry.py), and names from modules that import torch
@@ -85,9 +86,9 @@ CHECKS = (enough_test_anomalies, batch_fits_fleet, env_part_known,
           deferred(lambda: memory_fits(system_sizes)))
 CONFIG = dict(config_path="config/intersad_r", config_name="config")
 # Keys a resume may change beside every recipe's (intersad.run.RESUME_FREE): the baselines trained
-# apart; and a candidate trains the same whatever `train.candidates` is, the choice among them made
-# again on every run.
-RESUME_FREE = ("train.candidates", "baselines.rra", "baselines.rra_rounds", "baselines.search")
+# apart; a candidate trains the same whatever `train.candidates` is, the choice among them made
+# again on every run; and the blank pages are the tested probe's, not the trained one's.
+RESUME_FREE = ("train.candidates", "baselines.rra", "baselines.rra_rounds", "baselines.search", "test.blank_every")
 
 
 @checked_overrides(**CONFIG, rules=RULES)
@@ -220,8 +221,15 @@ def trained_methods(cfg, run, probe_spec, signal_to_noise) -> tuple[list, list]:
                 kept.append({"method": name, "seed": seed, "signal_to_noise": scores, "kept": best})
                 print(f"{name}, seed {seed}: candidates' signal-to-noise {[f'{x:.4g}' for x in scores]}; "
                       f"kept candidate {best}")
-            methods.append(Method(name, pi, build("detector", cfg.test.detector), cfg.test.feature, seed=seed))
+            methods.append(Method(name, blank_pages(cfg, pi), build("detector", cfg.test.detector), cfg.test.feature,
+                                  seed=seed))
     return methods, kept
+
+
+def blank_pages(cfg, pi):  # the trained probe as tested: with test.blank_every's blank pages, if any
+    from intersad.probes import BlankPages
+
+    return BlankPages(pi, cfg.test.blank_every) if cfg.test.blank_every else pi
 
 
 def baseline_methods(cfg, run, action_dim, signal_to_noise) -> list:

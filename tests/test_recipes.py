@@ -13,11 +13,13 @@ from hydra import compose, initialize_config_dir
 from hydra.errors import ConfigCompositionException
 
 from components import registry
+from components.cli import checkpoint_method
 from components.encoders import LSTMSeq, make_decoder, make_encoder
 from components.policies import make_policy
 from intersad import keys
 from intersad.checkpoint import BodyMismatchError, Checkpointer, load_checkpoint
 from intersad.losses import ReconstructionLoss, SENLoss
+from intersad.probes import BlankPages
 from intersad.replay import make_trajectory_buffer
 from intersad.training import TrainSchedule, train
 from tests.scripts import run_command
@@ -102,6 +104,9 @@ def test_intersad_r_smoke(tmp_path):
     assert (tmp_path / "summary.png").stat().st_size > 1000  # the three ratios in one figure
     run_recipe("intersad_r.py", "preset=smoke", f"run_dir={tmp_path}")  # a rerun of a finished run: every log once
     assert {p: p.read_text() for p in logs} == logs
+    # the synthetic users' trained probe is tested, and re-scored from its checkpoint, with its blank pages
+    tested = checkpoint_method(load_checkpoint(tmp_path / "checkpoints" / "intersad_r" / "seed0" / "checkpoint.pt"))
+    assert isinstance(tested.probe, BlankPages) and tested.probe.every == results["config"]["test"]["blank_every"] == 2
 
 
 @pytest.mark.slow

@@ -209,3 +209,34 @@ def test_make_users(monkeypatch):
     monkeypatch.delenv(WEIGHTS_ENV_VAR, raising=False)
     with pytest.raises(ValueError, match=WEIGHTS_ENV_VAR):
         make_users(VirtualTaobaoEnv, 10)
+
+
+def test_blank_pages_draw_no_click_so_a_faked_click_up_on_one_shows_without_noise():
+    """intersad.probes.BlankPages on the synthetic users: every other page is the action 0, which no
+    user clicks (interest 0 < the first threshold, whatever the logistic noise), so every inflater
+    whose faked page is blank shows there and no normal user does; the policy's own pages are its."""
+    from tensordict.nn import TensorDictModule
+
+    from intersad.evaluation import probe
+    from intersad.probes import BlankPages
+
+    n = 2000
+    anomalous = choose_anomalous(n, 0.05, seed=4)
+    fakes = FakeClicks(anomalous, 0.015, seed=1)  # 3 faked pages each
+    env = SyntheticUsersEnv(n, seed=7, reward_anomaly=fakes)
+    gen = torch.Generator().manual_seed(0)
+    direction = torch.rand(users_env.ACTION_DIM, generator=gen) * 2 - 1  # one page for everyone
+    policy = TensorDictModule(lambda obs: direction.expand(*obs.shape[:-1], -1), in_keys=[keys.OBS],
+                              out_keys=[keys.ACTION])
+    td = probe(env, BlankPages(policy, 2))
+    steps, actions = td[keys.STEP_COUNT][0, :, 0], td[keys.ACTION][0]
+    blank = steps % 2 == 1
+    assert blank.tolist() == [False, True] * (env.horizon // 2)
+    assert (actions[blank] == 0).all() and torch.equal(actions[~blank], direction.expand(int((~blank).sum()), -1))
+    clicks = td[keys.NEXT, keys.REWARD][..., 0][:, blank]  # [N, 5]
+    assert (clicks[~anomalous] == 0).all()
+    inflaters = anomalous & (fakes.sign > 0)
+    faked_blank = fakes._faked[:, blank].any(1)
+    assert torch.equal(clicks.sum(1) > 0, inflaters & faked_blank)
+    with pytest.raises(ValueError, match="every must be an int >= 1, got 0"):
+        BlankPages(policy, 0)

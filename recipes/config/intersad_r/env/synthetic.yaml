@@ -13,6 +13,7 @@ env:
   anomaly_strengths: [0.005, 0.01, 0.015]
 test:
   feature: reward_deviation  # each page's clicks less the user's median: AP 2-4x the raw clicks' (docs/results.md)
+  blank_every: 2     # every 2nd page shows nothing these users want (action 0): a faked click up shows without noise (docs/results.md)
 sen:
   relative_floor: 1.0e-2  # = relative_eps: a page nobody clicks scores 1 (docs/results.md, InterSAD-R)
 train:                    # and a closer reward model than VirtualTaobao's, trained longer
