@@ -106,7 +106,7 @@ def test_intersad_r_smoke(tmp_path):
     assert {p: p.read_text() for p in logs} == logs
     # the synthetic users' trained probe is tested, and re-scored from its checkpoint, with its blank pages
     tested = checkpoint_method(load_checkpoint(tmp_path / "checkpoints" / "intersad_r" / "seed0" / "checkpoint.pt"))
-    assert isinstance(tested.probe, BlankPages) and tested.probe.every == results["config"]["test"]["blank_every"] == 2
+    assert isinstance(tested.probe, BlankPages) and tested.probe.every == results["config"]["test"]["blank_every"] == 3
 
 
 @pytest.mark.slow

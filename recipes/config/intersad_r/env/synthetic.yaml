@@ -12,8 +12,9 @@ env:
   anomaly_name: fake_click_ratio
   anomaly_strengths: [0.005, 0.01, 0.015]
 test:
-  feature: reward_deviation  # each page's clicks less the user's median: AP 2-4x the raw clicks' (docs/results.md)
-  blank_every: 2     # every 2nd page shows nothing these users want (action 0): a faked click up shows without noise (docs/results.md)
+  feature: reward     # the raw clicks: with blank pages a user's median over the probe is no longer its level
+  blank_every: 3     # every 3rd page shows nothing these users want (action 0): a faked click up shows there
+                     # without noise; AP 2-5x, ROC-AUC level (docs/results.md, InterSAD-R)
 sen:
   relative_floor: 1.0e-2  # = relative_eps: a page nobody clicks scores 1 (docs/results.md, InterSAD-R)
 train:                    # and a closer reward model than VirtualTaobao's, trained longer
