@@ -14,7 +14,7 @@ env:
 test:
   feature: reward     # the raw clicks: with blank pages a user's median over the probe is no longer its level
   blank_every: 3     # every 3rd page shows nothing these users want (action 0): a faked click up shows there
-                     # without noise; AP 2-5x, ROC-AUC level (docs/results.md, InterSAD-R)
+                     # without noise: AP 1.4-3x, ROC-AUC level or up (docs/results.md, Blank pages)
 sen:
   relative_floor: 1.0e-2  # = relative_eps: a page nobody clicks scores 1 (docs/results.md, InterSAD-R)
 train:                    # and a closer reward model than VirtualTaobao's, trained longer
