@@ -44,7 +44,7 @@ from intersad.config import ArgumentParser, ConfigError, fleet_too_big, one_line
 from intersad.diagnosis import CONFIDENT
 from intersad.evaluation import Method
 from intersad.fleet import FleetEnv, compile_system
-from intersad.probes import BlankPages
+from intersad.probes import blank_pages
 from intersad.screening import screen
 
 PROBE_SETTINGS = ("horizon", "obs_noise", "reset", "mass", "control_timestep", "backend")
@@ -60,11 +60,11 @@ def checkpoint_method(state: dict, detector=None) -> Method:
     detector = config["test"]["detector"] if detector is None else detector
     if "policy" not in modules:
         raise ConfigError("the checkpoint holds no policy to probe with")
-    probe = modules["policy"]
-    if config["test"].get("blank_every"):  # InterSAD-R's trained probe is tested with its blank pages
-        probe = BlankPages(probe, config["test"]["blank_every"])
-    return Method("checkpoint", probe, registry.build("detector", detector), config["test"]["feature"],
-                  encoder=modules.get("model_loss.encoder"))  # a searched probe has no encoder
+    every = config["test"].get("blank_every", 0)  # InterSAD-R's trained probe is tested with its blank pages
+    if isinstance(every, bool) or not isinstance(every, int) or every < 0:
+        raise ConfigError(f"the checkpoint's test.blank_every={every!r}: must be an int >= 0")
+    return Method("checkpoint", blank_pages(modules["policy"], every), registry.build("detector", detector),
+                  config["test"]["feature"], encoder=modules.get("model_loss.encoder"))  # a searched probe has none
 
 
 LABELS = "0 or 1 (or true/false), or left out (unlabelled)"

@@ -2,7 +2,7 @@
 
 These are the framework's own probes: the probe search (``intersad/probe_search.py``) returns an
 ``OpenLoopSequence``, the random-probing baselines (``intersad/evaluation.py``) play the other two;
-``BlankPages`` interleaves pages nobody responds to into a (trained) policy's probe.
+``BlankPages`` (``blank_pages``) interleaves pages nobody responds to into a (trained) policy's probe.
 Every probe is a TensorDict module writing ``keys.ACTION``; it must not read the ``keys.SYSTEM``
 sub-tree (labels, system index).
 """
@@ -110,3 +110,8 @@ class BlankPages(TensorDictModuleBase):
         action = tensordict.get(keys.ACTION)
         tensordict.set(keys.ACTION, torch.where(blank, torch.zeros_like(action), action))
         return tensordict
+
+
+def blank_pages(policy, every: int):
+    """``policy`` as tested with ``every``'s blank pages (``BlankPages``); ``every=0``: ``policy`` itself."""
+    return BlankPages(policy, every) if every else policy

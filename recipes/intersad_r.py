@@ -188,6 +188,7 @@ def trained_methods(cfg, run, probe_spec, signal_to_noise) -> tuple[list, list]:
     from components.registry import build
     from intersad.evaluation import Method
     from intersad.losses import RewardPredictionLoss
+    from intersad.probes import blank_pages
     from intersad.replay import make_trajectory_buffer
     from intersad.run import candidate_seed, variants
 
@@ -221,15 +222,9 @@ def trained_methods(cfg, run, probe_spec, signal_to_noise) -> tuple[list, list]:
                 kept.append({"method": name, "seed": seed, "signal_to_noise": scores, "kept": best})
                 print(f"{name}, seed {seed}: candidates' signal-to-noise {[f'{x:.4g}' for x in scores]}; "
                       f"kept candidate {best}")
-            methods.append(Method(name, blank_pages(cfg, pi), build("detector", cfg.test.detector), cfg.test.feature,
-                                  seed=seed))
+            methods.append(Method(name, blank_pages(pi, cfg.test.blank_every), build("detector", cfg.test.detector),
+                                  cfg.test.feature, seed=seed))
     return methods, kept
-
-
-def blank_pages(cfg, pi):  # the trained probe as tested: with test.blank_every's blank pages, if any
-    from intersad.probes import BlankPages
-
-    return BlankPages(pi, cfg.test.blank_every) if cfg.test.blank_every else pi
 
 
 def baseline_methods(cfg, run, action_dim, signal_to_noise) -> list:

@@ -18,6 +18,7 @@ from components.encoders import LSTMSeq, make_decoder, make_encoder
 from components.policies import make_policy
 from intersad import keys
 from intersad.checkpoint import BodyMismatchError, Checkpointer, load_checkpoint
+from intersad.config import ConfigError
 from intersad.losses import ReconstructionLoss, SENLoss
 from intersad.probes import BlankPages
 from intersad.replay import make_trajectory_buffer
@@ -105,8 +106,12 @@ def test_intersad_r_smoke(tmp_path):
     run_recipe("intersad_r.py", "preset=smoke", f"run_dir={tmp_path}")  # a rerun of a finished run: every log once
     assert {p: p.read_text() for p in logs} == logs
     # the synthetic users' trained probe is tested, and re-scored from its checkpoint, with its blank pages
-    tested = checkpoint_method(load_checkpoint(tmp_path / "checkpoints" / "intersad_r" / "seed0" / "checkpoint.pt"))
+    state = load_checkpoint(tmp_path / "checkpoints" / "intersad_r" / "seed0" / "checkpoint.pt")
+    tested = checkpoint_method(state)
     assert isinstance(tested.probe, BlankPages) and tested.probe.every == results["config"]["test"]["blank_every"] == 3
+    state["config"]["test"]["blank_every"] = -1  # someone else's checkpoint: a bad value is named, one line
+    with pytest.raises(ConfigError, match=r"the checkpoint's test.blank_every=-1: must be an int >= 0"):
+        checkpoint_method(state)
 
 
 @pytest.mark.slow
