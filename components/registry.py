@@ -412,3 +412,12 @@ def make_systems(env, *, num_systems: int, anomaly_ratio: float, seed: int, stre
         return make_fleet(env, num_systems=num_systems, anomaly_ratio=0.0, num_probe=num_probe, seed=seed,
                           reward_anomaly=sensor)
     return make_fleet(env, num_systems=num_systems, anomaly_ratio=anomaly_ratio, num_probe=num_probe, seed=seed)
+
+
+def calibration_fleet(config):
+    """The normal fleet on which a run makes its label-free test-time choices (``test.gains``):
+    ``train.num_systems`` normal systems of its env, seeded by its ``seed``; ``config`` is the run's
+    config (a Hydra config, or a checkpoint's as a dict)."""
+    config = _plain(config)
+    return make_systems(config["env"], num_systems=config["train"]["num_systems"], anomaly_ratio=0.0,
+                        strength=config["anomaly"]["strengths"][0], seed=config["seed"])

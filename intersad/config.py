@@ -113,11 +113,12 @@ def subset(*options, min_len: int = 0) -> Rule:
     return rule
 
 
-def numbers(min_len: int = 1, min: float | None = None) -> Rule:
+def numbers(min_len: int = 1, min: float | None = None, open_min: bool = False) -> Rule:
     def rule(v):
         if (not isinstance(v, (list, tuple, ListConfig)) or len(v) < min_len or not all(_is_number(x) for x in v)
-                or (min is not None and any(x < min for x in v))):
-            return f"must be a list of at least {min_len} finite number(s)" + (f" >= {min}" if min is not None else "")
+                or (min is not None and any(x < min or (open_min and x == min) for x in v))):
+            bound = f" {'>' if open_min else '>='} {min}" if min is not None else ""
+            return f"must be a list of at least {min_len} finite number(s)" + bound
     return rule
 
 

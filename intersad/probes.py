@@ -2,7 +2,8 @@
 
 These are the framework's own probes: the probe search (``intersad/probe_search.py``) returns an
 ``OpenLoopSequence``, the random-probing baselines (``intersad/evaluation.py``) play the other two;
-``BlankPages`` (``blank_pages``) interleaves pages nobody responds to into a (trained) policy's probe.
+``BlankPages`` (``blank_pages``) interleaves pages nobody responds to into a (trained) policy's probe,
+and ``ActionGain`` scales its actions (by the gain ``intersad.steadiness`` chooses).
 Every probe is a TensorDict module writing ``keys.ACTION``; it must not read the ``keys.SYSTEM``
 sub-tree (labels, system index).
 """
@@ -115,3 +116,21 @@ class BlankPages(TensorDictModuleBase):
 def blank_pages(policy, every: int):
     """``policy`` as tested with ``every``'s blank pages (``BlankPages``); ``every=0``: ``policy`` itself."""
     return BlankPages(policy, every) if every else policy
+
+
+class ActionGain(TensorDictModuleBase):
+    """``policy`` with its action multiplied by ``gain`` (a closed-loop policy still reads what the
+    scaled pages did). Why: a trained probe can hold its systems near a response threshold, where
+    the page's noise flips normal systems; a smaller gain moves them into the middle of a response
+    band, where only a faked response changes the count (``intersad.steadiness`` picks it, label-free)."""
+
+    def __init__(self, policy, gain: float):
+        super().__init__()
+        if isinstance(gain, bool) or not isinstance(gain, (int, float)) or not gain > 0:
+            raise ValueError(f"ActionGain: gain must be a number > 0, got {gain!r}")
+        self.policy, self.gain = policy, float(gain)
+        self.in_keys, self.out_keys = list(policy.in_keys), list(policy.out_keys)
+
+    def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
+        tensordict = self.policy(tensordict)
+        return tensordict.set(keys.ACTION, tensordict.get(keys.ACTION) * self.gain)

@@ -56,7 +56,7 @@ RULES = {
     "train.explore_std": number(min=0), "train.candidates": integer(min=1), "anomaly.strengths": numbers(min_len=1),
     "model.reward_hidden": integer(min=1), "sen.target": choice("reward", "embedding"),
     "sen.relative_eps": number(min=0, open_min=True), "sen.relative_floor": number(min=0),
-    "test.blank_every": integer(min=0),
+    "test.blank_every": integer(min=0), "test.gains": numbers(min_len=1, min=0, open_min=True),
     "baselines.random": boolean, "baselines.rra": boolean, "baselines.rra_rounds": integer(min=1),
     "baselines.ablations": subset("sen"), "baselines.search": boolean,
     # deferred: the parts (components/registry.py), and names from modules that import torch
@@ -87,8 +87,9 @@ CHECKS = (enough_test_anomalies, batch_fits_fleet, env_part_known,
 CONFIG = dict(config_path="config/intersad_r", config_name="config")
 # Keys a resume may change beside every recipe's (intersad.run.RESUME_FREE): the baselines trained
 # apart; a candidate trains the same whatever `train.candidates` is, the choice among them made
-# again on every run; and the blank pages are the tested probe's, not the trained one's.
-RESUME_FREE = ("train.candidates", "baselines.rra", "baselines.rra_rounds", "baselines.search", "test.blank_every")
+# again on every run; and the blank pages and the gain are the tested probe's, not the trained one's.
+RESUME_FREE = ("train.candidates", "baselines.rra", "baselines.rra_rounds", "baselines.search", "test.blank_every",
+               "test.gains")
 
 
 @checked_overrides(**CONFIG, rules=RULES)
@@ -122,7 +123,7 @@ def main(cfg: DictConfig) -> None:
 
     # Training: InterSAD-R and its ablation, each seed's train.candidates, the one whose reward stands
     # out most kept (label-free); then the baselines' probes.
-    methods, kept = trained_methods(cfg, run, probe_spec, signal_to_noise)
+    methods, kept, gains = trained_methods(cfg, run, probe_spec, signal_to_noise)
     methods += baseline_methods(cfg, run, action_dim, signal_to_noise)
 
     # Evaluation: one table per anomaly strength, every method on the same test fleets.
@@ -135,7 +136,8 @@ def main(cfg: DictConfig) -> None:
         runs.append({cfg.anomaly.name: strength, **tables(results, methods)})
 
     # Report: the table per strength, ROC curves and embeddings, the logger's.
-    run.report(sections, {"runs": runs, **({"candidates": kept} if kept else {})}, embed=["InterSAD-R"],
+    choices = {**({"candidates": kept} if kept else {}), **({"gains": gains} if gains else {})}
+    run.report(sections, {"runs": runs, **choices}, embed=["InterSAD-R"],
                title=f"InterSAD-R on {cfg.env.name}: ROC-AUC / AP over {cfg.test.repeats} test fleets")
 
 
@@ -179,20 +181,22 @@ def models(cfg, probe_spec):
     return pi, enc, dec, sen, collect
 
 
-def trained_methods(cfg, run, probe_spec, signal_to_noise) -> tuple[list, list]:
+def trained_methods(cfg, run, probe_spec, signal_to_noise) -> tuple[list, list, list]:
     """InterSAD-R and its ablation, each trained train.candidates times per seed (candidate c from torch
     seed candidate_seed(seed, c); candidate 0: the seed itself); the candidate whose reward stands out
-    most is kept, label-free. Returns the methods and, where there was a choice, what was kept."""
+    most is kept, label-free, and tested at the gain of test.gains under which normal users answer it
+    most steadily. Returns the methods and, where there was a choice, what was kept and each gain."""
     import torch
 
-    from components.registry import build
+    from components.registry import build, calibration_fleet
     from intersad.evaluation import Method
     from intersad.losses import RewardPredictionLoss
-    from intersad.probes import blank_pages
     from intersad.replay import make_trajectory_buffer
     from intersad.run import candidate_seed, variants
+    from intersad.steadiness import tested_probe
 
-    methods, kept = [], []
+    methods, kept, gains = [], [], []
+    calibration = functools.cache(lambda: calibration_fleet(cfg))  # built once, and only for several gains
     for seed in run.seeds:
         trained = {}
         for candidate in range(cfg.train.candidates):
@@ -222,9 +226,13 @@ def trained_methods(cfg, run, probe_spec, signal_to_noise) -> tuple[list, list]:
                 kept.append({"method": name, "seed": seed, "signal_to_noise": scores, "kept": best})
                 print(f"{name}, seed {seed}: candidates' signal-to-noise {[f'{x:.4g}' for x in scores]}; "
                       f"kept candidate {best}")
-            methods.append(Method(name, blank_pages(pi, cfg.test.blank_every), build("detector", cfg.test.detector),
-                                  cfg.test.feature, seed=seed))
-    return methods, kept
+            tested, gain, steadiness = tested_probe(pi, cfg.test.blank_every, cfg.test.gains, calibration, cfg.seed)
+            if steadiness is not None:
+                gains.append({"method": name, "seed": seed, "gain": gain, "steadiness": steadiness})
+                print(f"{name}, seed {seed}: tested at gain {gain:g}, under which normal users answer "
+                      f"{max(steadiness):.1%} of the probe's pages alike (test.gains)")
+            methods.append(Method(name, tested, build("detector", cfg.test.detector), cfg.test.feature, seed=seed))
+    return methods, kept, gains
 
 
 def baseline_methods(cfg, run, action_dim, signal_to_noise) -> list:

@@ -2,6 +2,7 @@
 
 import json
 import os
+import re
 import subprocess
 import sys
 from pathlib import Path
@@ -106,12 +107,19 @@ def test_intersad_r_smoke(tmp_path):
     run_recipe("intersad_r.py", "preset=smoke", f"run_dir={tmp_path}")  # a rerun of a finished run: every log once
     assert {p: p.read_text() for p in logs} == logs
     # the synthetic users' trained probe is tested, and re-scored from its checkpoint, with its blank pages
+    # and at the gain the run chose (the same label-free choice, made again)
     state = load_checkpoint(tmp_path / "checkpoints" / "intersad_r" / "seed0" / "checkpoint.pt")
     tested = checkpoint_method(state)
-    assert isinstance(tested.probe, BlankPages) and tested.probe.every == results["config"]["test"]["blank_every"] == 3
-    state["config"]["test"]["blank_every"] = -1  # someone else's checkpoint: a bad value is named, one line
-    with pytest.raises(ConfigError, match=r"the checkpoint's test.blank_every=-1: must be an int >= 0"):
-        checkpoint_method(state)
+    assert isinstance(tested.probe, BlankPages) and tested.probe.every == results["config"]["test"]["blank_every"] == 2
+    chosen = {(g["method"], g["seed"]): g for g in results["gains"]}
+    gains = results["config"]["test"]["gains"]
+    assert all(len(g["steadiness"]) == len(gains) and g["gain"] in gains for g in chosen.values())
+    assert getattr(tested.probe.policy, "gain", 1.0) == chosen["InterSAD-R", 0]["gain"]
+    for key, value, problem in (("blank_every", -1, "must be an int >= 0"),  # someone else's checkpoint: named
+                                ("gains", [0.5, 0.0], "must be a list of at least 1 finite number(s) > 0")):
+        bad = {**state, "config": {**state["config"], "test": {**state["config"]["test"], key: value}}}
+        with pytest.raises(ConfigError, match=re.escape(f"the checkpoint's test.{key}={value!r}: {problem}")):
+            checkpoint_method(bad)
 
 
 @pytest.mark.slow

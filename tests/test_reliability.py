@@ -121,6 +121,7 @@ BAD = [
     ("intersad_r", "train.batch_size=1", "train.batch_size=1: must be an int >= 2"),
     ("intersad_r", "sen.target=x", "sen.target=x: must be one of ['reward', 'embedding']"),
     ("intersad_r", "test.blank_every=-1", "test.blank_every=-1: must be an int >= 0"),
+    ("intersad_r", "test.gains=[0.5,0]", "test.gains=[0.5, 0]: must be a list of at least 1 finite number(s) > 0"),
     ("intersad_r", "anomaly.strengths=[]", "anomaly.strengths=[]: must be a list of at least 1 finite number"),
     ("intersad_r", "test.anomaly_ratio=0.001", "test.num_systems=300 with test.anomaly_ratio=0.001: 0 anomalous"),
     ("intersad_r", "env=virtualtaobao", "env.weights_dir: must be given"),

@@ -240,3 +240,38 @@ def test_blank_pages_draw_no_click_so_a_faked_click_up_on_one_shows_without_nois
     assert torch.equal(clicks.sum(1) > 0, inflaters & faked_blank)
     with pytest.raises(ValueError, match="every must be an int >= 1, got 0"):
         BlankPages(policy, 0)
+
+
+def test_the_steadiest_gain_moves_users_held_at_a_click_threshold_into_the_band():
+    """intersad.probes.steadiest_gain on the synthetic users: a probe holding every user's interest on
+    the threshold between 1 and 2 clicks (1.15) leaves each page to the noise; at gain .8 (interest
+    .92, mid-band) every user clicks once, page after page, and that gain is chosen, label-free."""
+    from tensordict.nn import TensorDictModule
+
+    from intersad.probes import ActionGain
+    from intersad.steadiness import steadiest_gain, steadiness, tested_probe
+
+    env = SyntheticUsersEnv(500, seed=3, satiation=0.0, drift=0.0)  # taste fixed: the interest is the probe's
+
+    def at_threshold(obs):  # reads the hidden taste (a test's oracle): a = lam sign(w), interest lam |w|_1 / sqrt(27)
+        taste = env.taste
+        lam = 1.15 * math.sqrt(users_env.ACTION_DIM) / taste.abs().sum(-1, keepdim=True)
+        return lam.clamp(max=1.0) * taste.sign()
+
+    policy = TensorDictModule(at_threshold, in_keys=[keys.OBS], out_keys=[keys.ACTION])
+    gain, scores = steadiest_gain(policy, env, [0.6, 0.8, 1.0], every=2)
+    assert gain == 0.8 and scores[1] > 0.95 and scores[2] < 0.7, scores
+    # the choice is the probe a recipe tests: the gain, then the blank pages
+    tested, chosen, again = tested_probe(policy, 2, [0.6, 0.8, 1.0], calibration=lambda: env)
+    assert (chosen, again) == (gain, scores) and isinstance(tested.policy, ActionGain) and tested.policy.gain == 0.8
+    assert tested_probe(policy, 0, [1.0]) == (policy, 1.0, None)  # one gain: nothing to choose, no fleet built
+    # a probe nobody answers is steady at no gain: ties keep the probe as trained (gain 1)
+    blank = TensorDictModule(lambda obs: torch.zeros(*obs.shape[:-1], users_env.ACTION_DIM), in_keys=[keys.OBS],
+                             out_keys=[keys.ACTION])
+    assert steadiest_gain(blank, env, [0.5, 1.0, 2.0]) == (1.0, [0.0, 0.0, 0.0])
+    # steadiness: the held pages (every 2nd left out) at the system's own median and >= 1
+    reward = torch.tensor([[1.0, 0, 1, 0, 1, 0], [2, 0, 1, 5, 1, 0], [0, 0, 0, 0, 0, 0]])
+    assert steadiness(reward, every=2) == pytest.approx(5 / 9)
+    for bad in (0, -1.0, True, "1"):
+        with pytest.raises(ValueError, match=f"ActionGain: gain must be a number > 0, got {bad!r}"):
+            ActionGain(policy, bad)

@@ -13,8 +13,11 @@ env:
   anomaly_strengths: [0.005, 0.01, 0.015]
 test:
   feature: reward     # the raw clicks: with blank pages a user's median over the probe is no longer its level
-  blank_every: 3     # every 3rd page shows nothing these users want (action 0): a faked click up shows there
-                     # without noise: AP 1.4-3x, ROC-AUC level or up (docs/results.md, Blank pages)
+  blank_every: 2     # every 2nd page shows nothing these users want (action 0): a faked click up shows there
+                     # without noise (docs/results.md, Blank pages)
+  gains: [0.3, 0.35, 0.4, 0.45, 0.5, 0.55, 0.6, 0.65, 0.7, 0.75, 0.8, 0.85, 0.9, 0.95, 1.0]
+                     # the pages between at the gain under which normal users click alike page after page,
+                     # mid-band, where a faked click fewer shows too (docs/results.md, Probe gain)
 sen:
   relative_floor: 1.0e-2  # = relative_eps: a page nobody clicks scores 1 (docs/results.md, InterSAD-R)
 train:                    # and a closer reward model than VirtualTaobao's, trained longer
