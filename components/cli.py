@@ -64,7 +64,7 @@ def checkpoint_method(state: dict, detector=None) -> Method:
     every, gains = config["test"].get("blank_every", 0), config["test"].get("gains", [1.0])
     if isinstance(every, bool) or not isinstance(every, int) or every < 0:
         raise ConfigError(f"the checkpoint's test.blank_every={every!r}: must be an int >= 0")
-    problem = numbers(min_len=1, min=0, open_min=True)(gains)
+    problem = numbers(min_len=1, min=0, max=1, open_min=True)(gains)
     if problem:
         raise ConfigError(f"the checkpoint's test.gains={gains!r}: {problem}")
     tested, _, _ = tested_probe(modules["policy"], every, gains, lambda: registry.calibration_fleet(config),

@@ -51,10 +51,14 @@ def _is_number(v) -> bool:
     return isinstance(v, (int, float)) and not isinstance(v, bool) and math.isfinite(v)
 
 
-def _bounds(kind: str, min, max, open_min=False, open_max=False) -> str:
+def _limits(min, max, open_min=False, open_max=False) -> str:  # " >= 0 and < 1", or ""
     parts = ([f"{'>' if open_min else '>='} {min}"] if min is not None else []) + (
         [f"{'<' if open_max else '<='} {max}"] if max is not None else [])
-    return f"must be {kind}" + (" " + " and ".join(parts) if parts else "")
+    return " " + " and ".join(parts) if parts else ""
+
+
+def _bounds(kind: str, min, max, open_min=False, open_max=False) -> str:
+    return f"must be {kind}" + _limits(min, max, open_min, open_max)
 
 
 def integer(min: int | None = None, max: int | None = None) -> Rule:
@@ -113,12 +117,13 @@ def subset(*options, min_len: int = 0) -> Rule:
     return rule
 
 
-def numbers(min_len: int = 1, min: float | None = None, open_min: bool = False) -> Rule:
+def numbers(min_len: int = 1, min: float | None = None, max: float | None = None, open_min: bool = False) -> Rule:
+    each = number(min, max, open_min)
+    text = f"must be a list of at least {min_len} finite number(s)" + _limits(min, max, open_min)
+
     def rule(v):
-        if (not isinstance(v, (list, tuple, ListConfig)) or len(v) < min_len or not all(_is_number(x) for x in v)
-                or (min is not None and any(x < min or (open_min and x == min) for x in v))):
-            bound = f" {'>' if open_min else '>='} {min}" if min is not None else ""
-            return f"must be a list of at least {min_len} finite number(s)" + bound
+        if not isinstance(v, (list, tuple, ListConfig)) or len(v) < min_len or any(each(x) for x in v):
+            return text
     return rule
 
 

@@ -119,15 +119,16 @@ def blank_pages(policy, every: int):
 
 
 class ActionGain(TensorDictModuleBase):
-    """``policy`` with its action multiplied by ``gain`` (a closed-loop policy still reads what the
-    scaled pages did). Why: a trained probe can hold its systems near a response threshold, where
-    the page's noise flips normal systems; a smaller gain moves them into the middle of a response
-    band, where only a faked response changes the count (``intersad.steadiness`` picks it, label-free)."""
+    """``policy`` with its action multiplied by ``gain`` in (0, 1], so it stays in the action box (a
+    closed-loop policy still reads what the scaled pages did). Why: a trained probe can hold its
+    systems near a response threshold, where the page's noise flips normal systems; a smaller gain
+    moves them into the middle of a response band, where only a faked response changes the count
+    (``intersad.steadiness`` picks it, label-free)."""
 
     def __init__(self, policy, gain: float):
         super().__init__()
-        if isinstance(gain, bool) or not isinstance(gain, (int, float)) or not gain > 0:
-            raise ValueError(f"ActionGain: gain must be a number > 0, got {gain!r}")
+        if isinstance(gain, bool) or not isinstance(gain, (int, float)) or not 0 < gain <= 1:
+            raise ValueError(f"ActionGain: gain must be a number in (0, 1], got {gain!r}")
         self.policy, self.gain = policy, float(gain)
         self.in_keys, self.out_keys = list(policy.in_keys), list(policy.out_keys)
 

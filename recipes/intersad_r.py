@@ -56,7 +56,7 @@ RULES = {
     "train.explore_std": number(min=0), "train.candidates": integer(min=1), "anomaly.strengths": numbers(min_len=1),
     "model.reward_hidden": integer(min=1), "sen.target": choice("reward", "embedding"),
     "sen.relative_eps": number(min=0, open_min=True), "sen.relative_floor": number(min=0),
-    "test.blank_every": integer(min=0), "test.gains": numbers(min_len=1, min=0, open_min=True),
+    "test.blank_every": integer(min=0), "test.gains": numbers(min_len=1, min=0, max=1, open_min=True),
     "baselines.random": boolean, "baselines.rra": boolean, "baselines.rra_rounds": integer(min=1),
     "baselines.ablations": subset("sen"), "baselines.search": boolean,
     # deferred: the parts (components/registry.py), and names from modules that import torch
@@ -229,8 +229,8 @@ def trained_methods(cfg, run, probe_spec, signal_to_noise) -> tuple[list, list, 
             tested, gain, steadiness = tested_probe(pi, cfg.test.blank_every, cfg.test.gains, calibration, cfg.seed)
             if steadiness is not None:
                 gains.append({"method": name, "seed": seed, "gain": gain, "steadiness": steadiness})
-                print(f"{name}, seed {seed}: tested at gain {gain:g}, under which normal users answer "
-                      f"{max(steadiness):.1%} of the probe's pages alike (test.gains)")
+                print(f"{name}, seed {seed}: tested at gain {gain:g} (test.gains): {max(steadiness):.1%} of the "
+                      f"normal users' probed pages at the user's own usual count, and >= 1")
             methods.append(Method(name, tested, build("detector", cfg.test.detector), cfg.test.feature, seed=seed))
     return methods, kept, gains
 

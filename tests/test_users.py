@@ -2,6 +2,7 @@
 
 import math
 import os
+import re
 from pathlib import Path
 
 import pytest
@@ -268,10 +269,10 @@ def test_the_steadiest_gain_moves_users_held_at_a_click_threshold_into_the_band(
     # a probe nobody answers is steady at no gain: ties keep the probe as trained (gain 1)
     blank = TensorDictModule(lambda obs: torch.zeros(*obs.shape[:-1], users_env.ACTION_DIM), in_keys=[keys.OBS],
                              out_keys=[keys.ACTION])
-    assert steadiest_gain(blank, env, [0.5, 1.0, 2.0]) == (1.0, [0.0, 0.0, 0.0])
+    assert steadiest_gain(blank, env, [0.5, 0.8, 1.0]) == (1.0, [0.0, 0.0, 0.0])
     # steadiness: the held pages (every 2nd left out) at the system's own median and >= 1
     reward = torch.tensor([[1.0, 0, 1, 0, 1, 0], [2, 0, 1, 5, 1, 0], [0, 0, 0, 0, 0, 0]])
     assert steadiness(reward, every=2) == pytest.approx(5 / 9)
-    for bad in (0, -1.0, True, "1"):
-        with pytest.raises(ValueError, match=f"ActionGain: gain must be a number > 0, got {bad!r}"):
+    for bad in (0, -1.0, 1.5, True, "1"):
+        with pytest.raises(ValueError, match=re.escape(f"ActionGain: gain must be a number in (0, 1], got {bad!r}")):
             ActionGain(policy, bad)

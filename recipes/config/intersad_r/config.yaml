@@ -59,7 +59,8 @@ test:
   seed: 1000
   detector: ocsvm    # InterSAD-R's, on the reward sequence as the authors: a short name, {name: ..., args} or {_target_: ...}
   blank_every: 0     # > 0: every blank_every-th page of the trained probes is the action 0 (intersad.probes.BlankPages); per env
-  gains: [1.0]       # the trained probes' actions times a gain; several: the one normal users answer most steadily (label-free; per env)
+  gains: [1.0]       # the trained probes' actions times a gain in (0, 1]; several: the one normal users answer most
+                     # steadily (intersad.steadiness, label-free; per env)
   feature: reward      # reward (the sequence, as the authors) | reward_deviation (less each system's median; per env)
 
 search:              # InterSAD-R (search)'s probe: InterSAD-T's evolution strategy (intersad/probe_search.py)
