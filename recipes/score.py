@@ -53,12 +53,14 @@ def _setting(config: dict, item: str):
         setting = OmegaConf.from_dotlist([item])
     except Exception as e:  # a malformed KEY=VALUE
         raise ConfigError(f"--set {item}: {' '.join(str(e).split())}") from e
+    rules = _rules("intersad_t" if "body" in config else "intersad_r")  # InterSAD-T's configs have a body section
     node = config
     for part in key.split("."):
         if not sep or not isinstance(node, dict) or part not in node:
+            if sep and key in rules:  # a setting newer than the checkpoint (e.g. test.gains): its rule checks it
+                break
             raise ConfigError(f"--set {item}: no key {key} in the checkpoint's config (--set KEY=VALUE)")
         node = node[part]
-    rules = _rules("intersad_t" if "body" in config else "intersad_r")  # InterSAD-T's configs have a body section
     owner = max((k for k in rules if key == k or key.startswith(k + ".")), key=len, default=None)
     if owner is not None:  # the value its rule reads, e.g. the whole policy for --set policy.name=...
         value = OmegaConf.select(OmegaConf.merge(config, setting), owner)
@@ -89,7 +91,8 @@ def main(argv=None) -> dict:
     parser.add_argument("--out", default=None, help="where scores.csv and ranking.png go (default: scores/ beside "
                         "the checkpoint)")
     parser.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
-                        help="override a stored setting, e.g. env.weights_dir=DIR (repeatable)")
+                        help="override a stored setting, e.g. env.weights_dir=DIR, or set one of the recipe's "
+                        "newer than the checkpoint, e.g. test.gains=[0.4,0.5,1.0] (repeatable)")
     args = parser.parse_args(argv)
     if args.anomaly_ratio is not None and not 0 < args.anomaly_ratio < 1:
         parser.error(f"--anomaly-ratio={args.anomaly_ratio}: must be in (0, 1) (ROC-AUC needs both classes)")

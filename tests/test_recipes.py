@@ -18,7 +18,7 @@ from components.cli import checkpoint_method
 from components.encoders import LSTMSeq, make_decoder, make_encoder
 from components.policies import make_policy
 from intersad import keys
-from intersad.checkpoint import BodyMismatchError, Checkpointer, load_checkpoint
+from intersad.checkpoint import BodyMismatchError, Checkpointer, atomic_save, load_checkpoint
 from intersad.config import ConfigError
 from intersad.losses import ReconstructionLoss, SENLoss
 from intersad.probes import BlankPages
@@ -120,6 +120,17 @@ def test_intersad_r_smoke(tmp_path):
         bad = {**state, "config": {**state["config"], "test": {**state["config"]["test"], key: value}}}
         with pytest.raises(ConfigError, match=re.escape(f"the checkpoint's test.{key}={value!r}: {problem}")):
             checkpoint_method(bad)
+    # a checkpoint older than test.gains: recipes/score.py sets it all the same (its rule checks it); a key
+    # that no rule knows is still refused
+    old = tmp_path / "old" / "checkpoint.pt"
+    old.parent.mkdir()
+    del state["config"]["test"]["gains"]
+    atomic_save(state, old)
+    for setting, expected in (("test.gains=[0.5,1.0]", "roc_auc="), ("test.gains=[0.5,2]", "> 0 and <= 1"),
+                              ("test.gainz=[0.5]", "no key test.gainz in the checkpoint's config")):
+        score = run_command([sys.executable, str(ROOT / "recipes" / "score.py"), str(old), "--systems", "300",
+                             "--set", setting], timeout=120, cwd=ROOT)
+        assert expected in score.stdout + score.stderr, (setting, score.stderr[-2000:])
 
 
 @pytest.mark.slow
