@@ -121,6 +121,21 @@ def plot_roc(results: dict, path: str | Path, title: str = "") -> None:
     plt.close(fig)
 
 
+def plot_gains(choices: list[dict], gains: list[float], path: str | Path, title: str = "") -> None:
+    """Each trained probe's steadiness against its gain (``intersad.steadiness``; ``choices``: the
+    recipe's ``results.json["gains"]``), the gain kept ringed."""
+    fig, ax = plt.subplots(figsize=(5.5, 3.5))
+    for c in choices:
+        (line,) = ax.plot(gains, c["steadiness"], marker=".", label=f"{c['method']}, seed {c['seed']}: {c['gain']:g}")
+        ax.plot([c["gain"]], [max(c["steadiness"])], marker="o", markersize=9, fillstyle="none", color=line.get_color())
+    ax.set(xlabel="gain (test.gains)", ylabel="normal users' pages at their own count", ylim=(-0.02, 1.02))
+    ax.grid(alpha=0.25)
+    ax.set_title(_wrapped(f"{title}\nsteadiness of the calibration fleet" if title else "steadiness"), fontsize=9)
+    _legend_outside(ax, "probe, seed: gain kept")
+    fig.savefig(path, dpi=120, bbox_inches="tight")
+    plt.close(fig)
+
+
 def _tag_text(value) -> str:
     """A section's tag value as a label: a defect by its name (an edit list: ``edits``)."""
     if isinstance(value, dict) and isinstance(value.get("name"), str):

@@ -124,6 +124,10 @@ def main(cfg: DictConfig) -> None:
     # Training: InterSAD-R and its ablation, each seed's train.candidates, the one whose reward stands
     # out most kept (label-free); then the baselines' probes.
     methods, kept, gains = trained_methods(cfg, run, probe_spec, signal_to_noise)
+    if gains:  # each probe's steadiness against its gain, the one kept ringed
+        from intersad.report import plot_gains
+
+        plot_gains(gains, list(cfg.test.gains), run.dir / "gains.png", f"InterSAD-R on {cfg.env.name}")
     methods += baseline_methods(cfg, run, action_dim, signal_to_noise)
 
     # Evaluation: one table per anomaly strength, every method on the same test fleets.

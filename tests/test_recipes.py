@@ -115,6 +115,7 @@ def test_intersad_r_smoke(tmp_path):
     gains = results["config"]["test"]["gains"]
     assert all(len(g["steadiness"]) == len(gains) and g["gain"] in gains for g in chosen.values())
     assert getattr(tested.probe.policy, "gain", 1.0) == chosen["InterSAD-R", 0]["gain"]
+    assert (tmp_path / "gains.png").stat().st_size > 1000  # each probe's steadiness against its gain
     for key, value, problem in (("blank_every", -1, "must be an int >= 0"),  # someone else's checkpoint: named
                                 ("gains", [0.5, 0.0], "must be a list of at least 1 finite number(s) > 0 and <= 1")):
         bad = {**state, "config": {**state["config"], "test": {**state["config"]["test"], key: value}}}
