@@ -40,7 +40,7 @@ from omegaconf import OmegaConf
 
 from components import registry
 from intersad.checkpoint import load_checkpoint
-from intersad.config import ArgumentParser, ConfigError, fleet_too_big, numbers, one_line_errors
+from intersad.config import TESTED_PROBE_RULES, ArgumentParser, ConfigError, fleet_too_big, one_line_errors
 from intersad.diagnosis import CONFIDENT
 from intersad.evaluation import Method
 from intersad.fleet import FleetEnv, compile_system
@@ -60,15 +60,15 @@ def checkpoint_method(state: dict, detector=None) -> Method:
     detector = config["test"]["detector"] if detector is None else detector
     if "policy" not in modules:
         raise ConfigError("the checkpoint holds no policy to probe with")
-    # InterSAD-R's trained probe is tested with its blank pages, at its gain (chosen again: label-free, seeded)
-    every, gains = config["test"].get("blank_every", 0), config["test"].get("gains", [1.0])
-    if isinstance(every, bool) or not isinstance(every, int) or every < 0:
-        raise ConfigError(f"the checkpoint's test.blank_every={every!r}: must be an int >= 0")
-    problem = numbers(min_len=1, min=0, max=1, open_min=True)(gains)
-    if problem:
-        raise ConfigError(f"the checkpoint's test.gains={gains!r}: {problem}")
-    tested, _, _ = tested_probe(modules["policy"], every, gains, lambda: registry.calibration_fleet(config),
-                                config.get("seed", 0))
+    # InterSAD-R's trained probe is tested with its blank pages, at its gain (chosen again: label-free, seeded);
+    # a checkpoint without them (InterSAD-T's, an older one) is tested as trained
+    settings = {name: config["test"].get(name, default) for name, default in (("blank_every", 0), ("gains", [1.0]))}
+    for name, value in settings.items():
+        problem = TESTED_PROBE_RULES[f"test.{name}"](value)
+        if problem:
+            raise ConfigError(f"the checkpoint's test.{name}={value!r}: {problem}")
+    tested, _, _ = tested_probe(modules["policy"], settings["blank_every"], settings["gains"],
+                                lambda: registry.calibration_fleet(config), config.get("seed", 0))
     return Method("checkpoint", tested, registry.build("detector", detector), config["test"]["feature"],
                   encoder=modules.get("model_loss.encoder"))  # a searched probe has none
 

@@ -127,6 +127,10 @@ def numbers(min_len: int = 1, min: float | None = None, max: float | None = None
     return rule
 
 
+# How InterSAD-R tests a trained probe: the recipe's rules, and those a checkpoint's settings are checked by
+TESTED_PROBE_RULES = {"test.blank_every": integer(min=0), "test.gains": numbers(min_len=1, min=0, max=1, open_min=True)}
+
+
 def interval(v):
     """A ``[low, high]`` pair of positive numbers with low <= high."""
     if not (isinstance(v, (list, tuple, ListConfig)) and len(v) == 2 and all(_is_number(x) and x > 0 for x in v)

@@ -107,10 +107,15 @@ class BlankPages(TensorDictModuleBase):
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         tensordict = self.policy(tensordict)
-        blank = tensordict.get(keys.STEP_COUNT) % self.every == self.every - 1  # [..., 1]
+        blank = is_blank(tensordict.get(keys.STEP_COUNT), self.every)  # [..., 1]
         action = tensordict.get(keys.ACTION)
         tensordict.set(keys.ACTION, torch.where(blank, torch.zeros_like(action), action))
         return tensordict
+
+
+def is_blank(step, every: int):
+    """Whether step ``step`` (an int, or a tensor of them) is one of ``BlankPages(every)``'s blank steps."""
+    return step % every == every - 1
 
 
 def blank_pages(policy, every: int):

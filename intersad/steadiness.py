@@ -13,7 +13,7 @@ import torch
 
 from intersad import keys
 from intersad.evaluation import probe
-from intersad.probes import ActionGain, blank_pages
+from intersad.probes import ActionGain, blank_pages, is_blank
 
 
 def steadiness(reward: torch.Tensor, every: int = 0) -> float:
@@ -21,7 +21,7 @@ def steadiness(reward: torch.Tensor, every: int = 0) -> float:
     out) on which a system's response is its own median over those pages and at least 1: a count
     that neither the page's noise moved nor is too low for a response fewer to show. 1: every
     normal system answers every page alike; a faked response either way then stands out."""
-    held = reward if not every else reward[:, [t for t in range(reward.shape[1]) if t % every != every - 1]]
+    held = reward if not every else reward[:, ~is_blank(torch.arange(reward.shape[1]), every)]
     median = held.median(dim=1, keepdim=True).values
     return ((held == median) & (held >= 1)).float().mean().item()
 

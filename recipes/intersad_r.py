@@ -20,6 +20,7 @@ import hydra
 from omegaconf import DictConfig, OmegaConf
 
 from intersad.config import (
+    TESTED_PROBE_RULES,
     ConfigError,
     batch_fits_fleet,
     boolean,
@@ -56,7 +57,7 @@ RULES = {
     "train.explore_std": number(min=0), "train.candidates": integer(min=1), "anomaly.strengths": numbers(min_len=1),
     "model.reward_hidden": integer(min=1), "sen.target": choice("reward", "embedding"),
     "sen.relative_eps": number(min=0, open_min=True), "sen.relative_floor": number(min=0),
-    "test.blank_every": integer(min=0), "test.gains": numbers(min_len=1, min=0, max=1, open_min=True),
+    **TESTED_PROBE_RULES,
     "baselines.random": boolean, "baselines.rra": boolean, "baselines.rra_rounds": integer(min=1),
     "baselines.ablations": subset("sen"), "baselines.search": boolean,
     # deferred: the parts (components/registry.py), and names from modules that import torch
