@@ -55,8 +55,10 @@ def checkpoint_method(state: dict, detector=None) -> Method:
     ``detector`` if given, else the one its probe search chose, else its run's ``test.detector``."""
     config, modules = state["config"], registry.restore(state)
     chosen = state["extra"].get("detector")
-    if detector is None and chosen is not None:  # a search's choice among its run's proxy.detectors
-        detector = next((d for d in config.get("proxy", {}).get("detectors", []) if registry.key(d) == chosen), chosen)
+    if detector is None and chosen is not None:  # a search's choice among its run's proxy.readers or .detectors
+        proxy = config.get("proxy", {})
+        candidates = [*(proxy.get("readers") or []), *proxy.get("detectors", [])]
+        detector = next((d for d in candidates if registry.key(d) == chosen), chosen)
     detector = config["test"]["detector"] if detector is None else detector
     if "policy" not in modules:
         raise ConfigError("the checkpoint holds no policy to probe with")

@@ -370,21 +370,23 @@ def make_fleet(env, **kwargs) -> fleets.FleetEnv:
     return fleets.make_fleet(the_body, defect=defect(env.get("defect"), the_body.name), **settings)
 
 
-def make_proxy(cfg, seed: int, fresh: int = 0, surrogates: bool = True):
+def make_proxy(cfg, seed: int, fresh: int = 0, surrogates: bool = True, detectors=None, parts: float | None = None):
     """InterSAD-T's search objective from a recipe config's ``env``, ``proxy`` and ``test.feature``:
     a ``SensitivityProxy`` of the nominal body under the test protocol's physics and noise, seeded
     ``proxy.seed_offset + seed + 1_000_000 * fresh`` (``fresh`` > 0: a validator, drawn apart from
     every seed's search proxy). ``proxy.surrogates`` stand in for those of ``proxy.detectors`` they name;
-    ``surrogates=False``: fit ``proxy.detectors`` themselves."""
+    ``surrogates=False``: fit ``proxy.detectors`` themselves. ``detectors`` and ``parts`` replace
+    ``proxy.detectors`` and ``proxy.parts``."""
     from intersad.sensitivity import KINDS, PerturbationRanges, SensitivityProxy
 
     p = cfg.proxy
     ranges = PerturbationRanges(**{k: (None if p[k] is None else tuple(p[k])) for k in KINDS})
     protocol = {k: cfg.env[k] for k in ("obs_noise", "control_timestep", "reset", "mass", "horizon", "backend")}
-    fitted = named_detectors(p.detectors)
+    fitted = named_detectors(p.detectors if detectors is None else detectors)
     stand_ins = {k: build("detector", v) for k, v in p.surrogates.items() if k in fitted} if surrogates else {}
+    parts = p.parts if parts is None else parts
     return SensitivityProxy(body(cfg.env.body), ranges=ranges, num_normal=p.num_normal, per_group=p.per_group,
-                            draws=p.draws, detectors=fitted, surrogates=stand_ins, parts=p.parts,
+                            draws=p.draws, detectors=fitted, surrogates=stand_ins, parts=parts,
                             part_systems=p.part_systems, part_tail=p.part_tail, feature=cfg.test.feature,
                             seed=p.seed_offset + seed + 1_000_000 * fresh, **protocol)
 
@@ -394,6 +396,15 @@ def make_validators(cfg, seed: int) -> list:
     (none when ``search.finalists`` is 0), ``make_proxy(cfg, seed, fresh)`` for fresh = 1, 2, ..."""
     count = cfg.proxy.validation if cfg.search.finalists else 0
     return [make_proxy(cfg, seed, fresh) for fresh in range(1, 1 + count)]
+
+
+def make_readers(cfg, seed: int) -> list:
+    """The proxies that choose the detector reading a seed's found probe among ``proxy.readers``
+    (``intersad.sensitivity.best_reader``): its search proxy and validators, seeded alike, fitting
+    those detectors themselves and without the parts' score (which no detector reads)."""
+    count = cfg.proxy.validation if cfg.search.finalists else 0
+    return [make_proxy(cfg, seed, fresh, surrogates=False, detectors=cfg.proxy.readers, parts=0.0)
+            for fresh in range(1 + count)]
 
 
 def make_systems(env, *, num_systems: int, anomaly_ratio: float, seed: int, strength: float | None = None,

@@ -13,7 +13,7 @@ import json
 import logging
 import os
 from concurrent.futures import ThreadPoolExecutor
-from dataclasses import dataclass
+from dataclasses import dataclass, replace
 from pathlib import Path
 
 import numpy as np
@@ -268,11 +268,13 @@ class Run:
                              logger=self.logger, progress=self.progress)
 
     def search(self, name: str, *, objective, horizon: int, action_dim: int, seed: int | None = None,
-               validators=(), pool=None, position: int | None = None) -> SearchResult:
+               validators=(), pool=None, position: int | None = None, reader=None) -> SearchResult:
         """Search a probe for ``objective`` (``probe_search.search_probe`` with ``cfg.search``),
         resuming from this run directory; the probe found is also written as the method's
         checkpoint, so ``recipes/score.py`` scores it like a trained policy. ``pool``: where its
-        candidates are scored (``intersad.workers.ScorePool``; default: in this process)."""
+        candidates are scored (``intersad.workers.ScorePool``; default: in this process).
+        ``reader``: ``probe -> detector name``, the detector chosen for the probe found in place of
+        the search's own (written in the checkpoint alike)."""
         checkpointer = self.checkpointer(name, seed)
         result = search_probe(
             objective, horizon, action_dim, schedule=SearchSchedule(**OmegaConf.to_container(self.cfg.search)),
@@ -281,20 +283,23 @@ class Run:
             logger=self.logger, name=metric_path(name, None if seed is None else f"seed{seed}"), progress=self.progress,
             pool=pool, position=position, signature=self.signature,
         )
+        if reader is not None:
+            result = replace(result, detector=reader(result.probe))
         checkpointer.save(iteration=len(result.history) - 1, modules={"policy": result.probe}, optimizers={}, done=True,
                           extra={"sensitivity": result.score, "history": result.history, "detector": result.detector})
         return result
 
     def searches(self, name: str, objectives: dict[int, tuple], *, horizon: int, action_dim: int,
-                 pool) -> dict[int, SearchResult]:
+                 pool, readers: dict | None = None) -> dict[int, SearchResult]:
         """``search`` for every training seed, ``{seed: (objective, validators)}``, side by side: each
         seed's search in a thread of its own, all of them scoring on ``pool``'s workers (a pool
         that scores in this process runs them one after another). Each seed's result is what its
-        search alone gives."""
+        search alone gives. ``readers``: ``{seed: reader}``, each seed's ``search(reader=...)``."""
         def one(position, seed):
             objective, validators = objectives[seed]
             return seed, self.search(name, objective=objective, horizon=horizon, action_dim=action_dim, seed=seed,
-                                     validators=validators, pool=pool, position=position)
+                                     validators=validators, pool=pool, position=position,
+                                     reader=(readers or {}).get(seed))
 
         if not pool.parallel or len(objectives) == 1:
             return dict(one(None, seed) for seed in objectives)

@@ -189,6 +189,20 @@ class SensitivityProxy:
         return self.best_detector(policy)[1]
 
 
+def best_reader(policy, proxies) -> tuple[str, dict[str, float]]:
+    """The detector that reads a found probe best, chosen after its search (label-free): of the
+    ``proxies``' detectors, the one with the highest groups' mean ROC-AUC over every proxy (a seed's
+    search proxy and its validators, fitted with the candidates themselves); ties: the first listed.
+    Returns ``(name, {name: mean})``. The search keeps its own detectors; a detector chosen with the
+    probe steers the search elsewhere, one chosen for the probe found does not."""
+    groups: dict[str, list[float]] = {}
+    for proxy in proxies:
+        for name, scores in proxy.scores(policy).items():
+            groups.setdefault(name, []).append(float(np.mean(list(scores.values()))))
+    means = {name: float(np.mean(values)) for name, values in groups.items()}
+    return max(means, key=means.get), means
+
+
 def _rebuild(arguments: dict) -> SensitivityProxy:
     return SensitivityProxy(**arguments)
 

@@ -94,6 +94,7 @@ RULES = {
     "policy": part("policy"), "model.encoder": part("encoder"), "model.decoder": part("decoder"),
     "test.detector": part("detector"), "baselines.detectors": part("detector", many=True),
     "proxy.detectors": part("detector", many=True), "baselines.ddpg_detector": part("detector"),
+    "proxy.readers": deferred(lambda: optional(import_module("components.registry").rule("detector", many=True))),
     "proxy.surrogates": deferred(lambda: surrogates),
     "env.body": deferred(lambda: import_module("components.registry").body_rule),
     "env.mass": one_of("intersad.body_contract", "MASS_MODES"), "env.reset": one_of("intersad.body_contract", "RESETS"),
@@ -161,10 +162,11 @@ CONFIG = dict(config_path="config/intersad_t", config_name="config")
 # apart, the test protocol's own, where the search's candidates are scored (not what they score) and
 # the fast backend's threads (the same trajectories on any number). `train.population` only changes
 # float rounding, and a seed started alone resumes alone; the search's final pick (search.finalists,
-# proxy.validation) is recomputed from its checkpointed candidates on every run.
+# proxy.validation) and its probe's reader (proxy.readers) are recomputed from its checkpointed
+# candidates on every run.
 RESUME_FREE = ("train.population", "baselines.paper_loop", "baselines.ddpg", "baselines.ddpg_checkpoint_every",
                "baselines.ddpg_detector", "test.defects", "test.obs_noise", "test.embedding", "diagnosis",
-               "search.finalists", "proxy.validation", "workers", "ray", "env.nthread")
+               "search.finalists", "proxy.validation", "proxy.readers", "workers", "ray", "env.nthread")
 
 
 @body_files  # body=path/to/robot.xml
@@ -196,13 +198,16 @@ def main(cfg: DictConfig) -> None:
     # best of the search's initial random sequences (both picked among finalists re-scored on fresh
     # proxies, proxy.validation). Every seed's search side by side, their candidates scored by
     # `workers` processes (or on the Ray cluster at ray.address).
+    # With proxy.readers, the detector is chosen after the search, for the probe found, on the same proxies.
     proxies = {seed: (registry.make_proxy(cfg, seed), registry.make_validators(cfg, seed)) for seed in run.seeds}
+    readers = {seed: reader(cfg, seed) for seed in run.seeds} if cfg.proxy.readers else {}
     with ScorePool(cfg.workers, address=cfg.ray.address) as pool:
-        searches = run.searches("InterSAD-T", proxies, horizon=cfg.env.horizon, action_dim=action_dim, pool=pool)
+        searches = run.searches("InterSAD-T", proxies, horizon=cfg.env.horizon, action_dim=action_dim, pool=pool,
+                                readers=readers)
 
     # Training: every trained method once per training seed; each seed's results are its own, the table
     # pools them. The searched probes and the baselines' policies, then the paper's loop and its ablations.
-    methods = searched_methods(cfg, run, searches, proxies, obs_dim, action_dim)
+    methods = searched_methods(cfg, run, searches, proxies, readers, obs_dim, action_dim)
     if cfg.baselines.paper_loop:
         methods += paper_loop(cfg, run, proxies, obs_dim, action_dim)
 
@@ -271,9 +276,26 @@ def make_policy(cfg, obs_dim, action_dim):  # components/registry.py: the 400-30
     return build("policy", cfg.policy, obs_dim=obs_dim, action_dim=action_dim)
 
 
-def searched_methods(cfg, run, searches, proxies, obs_dim, action_dim) -> list:
+def reader(cfg, seed):
+    """``probe -> detector name``: the one of proxy.readers that the seed's search proxy and validators
+    see read the probe best (``intersad.sensitivity.best_reader``; printed with every candidate's mean)."""
+    from components import registry
+    from intersad.sensitivity import best_reader
+
+    proxies = registry.make_readers(cfg, seed)
+
+    def choose(probe, method="InterSAD-T"):
+        name, means = best_reader(probe, proxies)
+        print(f"{method} seed {seed}: read by {name} (proxy ROC-AUC "
+              + ", ".join(f"{k} {v:.3f}" for k, v in means.items()) + ")")
+        return name
+    return choose
+
+
+def searched_methods(cfg, run, searches, proxies, readers, obs_dim, action_dim) -> list:
     """Per seed, InterSAD-T's searched probe and RS-selected's, each read by the detector the proxy
-    chose for it, and DDPG's trained policy; then the random sequences' rows (RS-*)."""
+    chose for it (``readers[seed]`` where given), and DDPG's trained policy; then the random sequences'
+    rows (RS-*)."""
     import torch
 
     from components import registry
@@ -281,14 +303,15 @@ def searched_methods(cfg, run, searches, proxies, obs_dim, action_dim) -> list:
     from intersad.ddpg import train_ddpg
     from intersad.evaluation import Method, random_probing
 
-    feature, proxy_detectors = cfg.test.feature, registry.named_detectors(cfg.proxy.detectors)
+    feature, proxy_detectors = cfg.test.feature, registry.named_detectors(cfg.proxy.readers or cfg.proxy.detectors)
     methods = []
     for seed in run.seeds:
         torch.manual_seed(seed)  # what is built below draws from this seed's stream, as in a run of it alone
         found, sensitivity = searches[seed], proxies[seed][0]
         methods.append(Method("InterSAD-T", found.probe, proxy_detectors[found.detector], feature, seed=seed))
         if cfg.baselines.random:
-            best = sensitivity.best_detector(found.rs_selected)[0]
+            best = (readers[seed](found.rs_selected, "RS-selected") if readers
+                    else sensitivity.best_detector(found.rs_selected)[0])
             methods.append(Method("RS-selected", found.rs_selected, proxy_detectors[best], feature, seed=seed))
         if cfg.baselines.ddpg:
             ddpg_actor = train_ddpg(train_fleet(cfg, seed), make_policy(cfg, obs_dim, action_dim),

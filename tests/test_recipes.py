@@ -285,6 +285,21 @@ def test_csv_logs_have_a_header_that_a_resume_keeps(tmp_path):
 
 
 @pytest.mark.slow
+def test_readers_choose_the_searched_probes_detector_and_a_resume_may_change_them(tmp_path):
+    common = ("preset=smoke", f"run_dir={tmp_path}", "baselines.ddpg=false", "baselines.paper_loop=false",
+              "test.repeats=1", "diagnosis.enabled=false")
+    checkpoint = tmp_path / "checkpoints" / "intersad_t" / "seed0" / "checkpoint.pt"
+    proc = run_recipe("intersad_t.py", *common, "proxy.readers=[lof]")
+    assert re.search(r"InterSAD-T seed 0: read by lof \(proxy ROC-AUC lof 0\.\d{3}\)", proc.stdout)
+    assert "RS-selected seed 0: read by lof" in proc.stdout
+    state = load_checkpoint(checkpoint)
+    assert state["extra"]["detector"] == "lof"  # the reader's, not the search's iforest
+    assert type(checkpoint_method(state).detector).__name__ == "LOF"  # and recipes/score.py reads with it
+    run_recipe("intersad_t.py", *common)  # resumed without readers: the search's own choice again
+    assert load_checkpoint(checkpoint)["extra"]["detector"] == "iforest"
+
+
+@pytest.mark.slow
 def test_test_defects_give_one_table_each(tmp_path):
     run_recipe("intersad_t.py", "preset=smoke", f"run_dir={tmp_path}", "baselines.ddpg=false",
                "baselines.paper_loop=false",

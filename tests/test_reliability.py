@@ -112,6 +112,8 @@ BAD = [
     ("intersad_t", "search.mutation_std=0", "search.mutation_std=0: must be a finite number > 0"),
     ("intersad_t", "proxy.radius=[1.1,0.9]", "proxy.radius=[1.1, 0.9]: must be [low, high]"),
     ("intersad_t", "proxy.detectors=[]", "proxy.detectors=[]: must be a list of at least 1 detector(s)"),
+    ("intersad_t", "proxy.readers=[iforest,knm]", "proxy.readers=[iforest, knm]: entry 1: unknown detector 'knm'"),
+    ("intersad_t", "proxy.readers=iforest", "proxy.readers=iforest: must be a list of at least 1 detector(s)"),
     ("intersad_t", "sen.form=l1", "sen.form=l1: must be one of ['norm', 'variance', 'relative']"),
     ("intersad_t", "baselines.ablations=[dropout]", "baselines.ablations=[dropout]: must be a list of entries"),
     ("intersad_t", "baselines.ddpg=maybe", "baselines.ddpg=maybe: must be true or false"),

@@ -15,7 +15,14 @@ from components import registry
 from components.bodies import CHEETAH
 from components.detectors import LOF, BatchIForest, IForest
 from intersad.probes import OpenLoopSequence, SharedRandomSequence
-from intersad.sensitivity import PartSensitivity, PerturbationRanges, SensitivityProxy, body_parts, random_perturbation
+from intersad.sensitivity import (
+    PartSensitivity,
+    PerturbationRanges,
+    SensitivityProxy,
+    best_reader,
+    body_parts,
+    random_perturbation,
+)
 from tests.scripts import run_command
 
 ROOT = Path(__file__).resolve().parents[1]
@@ -72,6 +79,20 @@ def test_proxy_picks_the_detector_that_reads_the_probe_best():
     assert set(scores) == {"iforest", "lof"} and value == max(means.values()) == proxy(probe) and means[name] == value
     # pickled (as a worker process receives it), it rebuilds the same fleet: every score the same, to the bit
     assert pickle.loads(pickle.dumps(proxy)).scores(probe) == scores
+
+
+def test_the_reader_of_a_found_probe_is_the_detector_best_over_every_proxy_ties_to_the_first():
+    probe = SharedRandomSequence(10, 6, seed=1)
+    proxies = [SensitivityProxy(CHEETAH, num_normal=150, per_group=15, obs_noise=0.02, seed=seed,
+                                detectors={"iforest": IForest(), "lof": LOF()}) for seed in (2, 3)]
+    name, means = best_reader(probe, proxies)
+    each = [{d: np.mean(list(s.values())) for d, s in p.scores(probe).items()} for p in proxies]
+    assert means == pytest.approx({d: (each[0][d] + each[1][d]) / 2 for d in ("iforest", "lof")}, abs=1e-12)
+    assert name == max(means, key=means.get) and means["iforest"] != means["lof"]
+    twins = SensitivityProxy(CHEETAH, num_normal=150, per_group=15, obs_noise=0.02, seed=2,
+                             detectors={"b": IForest(), "a": IForest()})  # seeded alike: the same scores
+    name, means = best_reader(probe, [twins])
+    assert means["a"] == means["b"] and name == "b"  # a tie: the first listed
 
 
 def test_a_surrogate_is_fitted_in_its_detectors_place_and_the_choice_keeps_the_detectors_name():

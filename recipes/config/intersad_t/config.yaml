@@ -62,6 +62,8 @@ proxy:               # the search's label-free objective (intersad/sensitivity.p
   part_systems: 32     # its paired nominal systems, and systems per part
   part_tail: 1.0       # its score: the mean over this share of the parts, the worst revealed (1: every part)
   detectors: [iforest]  # InterSAD-T's detector: the one of these that reads its probe best on the proxy
+  readers: null        # or a list of detectors: InterSAD-T's detector is chosen after the search instead, the
+                       # one of these the proxy and its validators see read the probe found best (null: off)
   seed_offset: 100000  # proxy seed = seed_offset + training seed (apart from training and test fleets)
   validation: 2        # fresh proxies the finalists are re-scored on (proxy seed + 1000000 v, v = 1, 2...)
   surrogates: {iforest: batch_iforest}  # the detector fitted on the proxy in place of each of proxy.detectors:
