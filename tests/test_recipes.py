@@ -295,7 +295,7 @@ def test_readers_choose_the_searched_probes_detector_and_a_resume_may_change_the
     state = load_checkpoint(checkpoint)
     assert state["extra"]["detector"] == "lof"  # the reader's, not the search's iforest
     assert type(checkpoint_method(state).detector).__name__ == "LOF"  # and recipes/score.py reads with it
-    run_recipe("intersad_t.py", *common)  # resumed without readers: the search's own choice again
+    run_recipe("intersad_t.py", *common, "proxy.readers=null")  # resumed without: the search's own choice again
     assert load_checkpoint(checkpoint)["extra"]["detector"] == "iforest"
 
 

@@ -62,8 +62,9 @@ proxy:               # the search's label-free objective (intersad/sensitivity.p
   part_systems: 32     # its paired nominal systems, and systems per part
   part_tail: 1.0       # its score: the mean over this share of the parts, the worst revealed (1: every part)
   detectors: [iforest]  # InterSAD-T's detector: the one of these that reads its probe best on the proxy
-  readers: null        # or a list of detectors: InterSAD-T's detector is chosen after the search instead, the
-                       # one of these the proxy and its validators see read the probe found best (null: off)
+  readers: [iforest, ocsvm]  # InterSAD-T's detector, chosen after the search: the one of these the proxy and
+                       # its validators see read the probe found best (null: proxy.detectors' choice, made
+                       # with the search); on cheetah, walker, hopper as good or better (docs/results.md)
   seed_offset: 100000  # proxy seed = seed_offset + training seed (apart from training and test fleets)
   validation: 2        # fresh proxies the finalists are re-scored on (proxy seed + 1000000 v, v = 1, 2...)
   surrogates: {iforest: batch_iforest}  # the detector fitted on the proxy in place of each of proxy.detectors:
@@ -100,7 +101,7 @@ test:
   defects: null        # null: env.defect; or a list of defects, one table each ("runs" in results.json)
   obs_noise: null      # null: env.obs_noise; or a list of noise levels, one table each (with defects: each pair)
   detector: iforest    # the paper loop's: a short name, {name: iforest, n_estimators: 300} or {_target_: ...}
-                       # (InterSAD-T's is chosen on the proxy among proxy.detectors; DDPG's: baselines.ddpg_detector)
+                       # (InterSAD-T's is chosen on the proxy among proxy.readers; DDPG's: baselines.ddpg_detector)
   feature: response    # every method's: response (s_1..s_T, what the T actions led to) | state (s_0..s_{T-1},
                        # the paper's) | trajectory ((s_t, a_t) pairs); no embedding: InterSAD-T's probe has no encoder
   embedding: false     # true: the paper loop's rows also scored on their encoder's embedding ("supplementary")

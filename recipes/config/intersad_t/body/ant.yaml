@@ -18,6 +18,7 @@ search:
 # config.yaml's generic ranges widened on a log scale by 4 / 1.3 / 1 / 0.75 (radius / density / gear /
 # damping), read off python benchmarks/calibrate_proxy.py --body ant (docs/results.md, "A calibrated proxy").
 proxy:
+  readers: null       # iForest, the search's: the reader's choice is not measured on ant yet (docs/results.md)
   radius: [0.815, 1.216]
   density: [0.748, 1.337]
   gear: [0.85, 1.15]
