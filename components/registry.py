@@ -391,20 +391,19 @@ def make_proxy(cfg, seed: int, fresh: int = 0, surrogates: bool = True, detector
                             seed=p.seed_offset + seed + 1_000_000 * fresh, **protocol)
 
 
-def make_validators(cfg, seed: int) -> list:
+def make_validators(cfg, seed: int, **kwargs) -> list:
     """The fresh proxies a seed's search re-scores its finalists on: ``proxy.validation`` of them
-    (none when ``search.finalists`` is 0), ``make_proxy(cfg, seed, fresh)`` for fresh = 1, 2, ..."""
+    (none when ``search.finalists`` is 0), ``make_proxy(cfg, seed, fresh, **kwargs)`` for fresh = 1, 2, ..."""
     count = cfg.proxy.validation if cfg.search.finalists else 0
-    return [make_proxy(cfg, seed, fresh) for fresh in range(1, 1 + count)]
+    return [make_proxy(cfg, seed, fresh, **kwargs) for fresh in range(1, 1 + count)]
 
 
 def make_readers(cfg, seed: int) -> list:
     """The proxies that choose the detector reading a seed's found probe among ``proxy.readers``
     (``intersad.sensitivity.best_reader``): its search proxy and validators, seeded alike, fitting
     those detectors themselves and without the parts' score (which no detector reads)."""
-    count = cfg.proxy.validation if cfg.search.finalists else 0
-    return [make_proxy(cfg, seed, fresh, surrogates=False, detectors=cfg.proxy.readers, parts=0.0)
-            for fresh in range(1 + count)]
+    kwargs = dict(surrogates=False, detectors=cfg.proxy.readers, parts=0.0)
+    return [make_proxy(cfg, seed, **kwargs), *make_validators(cfg, seed, **kwargs)]
 
 
 def make_systems(env, *, num_systems: int, anomaly_ratio: float, seed: int, strength: float | None = None,

@@ -178,8 +178,7 @@ class SensitivityProxy:
     def best_detector(self, policy) -> tuple[str, float]:
         """The detector that reads ``policy``'s probe best, and the proxy's score with it: its mean
         ROC-AUC over the groups, with ``parts`` the weight of ``PartSensitivity``'s mean in its place."""
-        means = {name: float(np.mean(list(s.values()))) for name, s in self.scores(policy).items()}
-        best = max(means, key=means.get)
+        best, means = best_reader(policy, [self])
         if self.part_sensitivity is None:
             return best, means[best]
         return best, (1 - self.parts) * means[best] + self.parts * self.part_sensitivity(policy)

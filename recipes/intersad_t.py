@@ -12,6 +12,7 @@ component by changing the line that builds it.
 """
 
 import copy
+import functools
 import os
 from importlib import import_module
 from xml.etree import ElementTree
@@ -282,10 +283,10 @@ def reader(cfg, seed):
     from components import registry
     from intersad.sensitivity import best_reader
 
-    proxies = registry.make_readers(cfg, seed)
+    proxies = functools.cache(lambda: registry.make_readers(cfg, seed))  # built once the probe is found
 
     def choose(probe, method="InterSAD-T"):
-        name, means = best_reader(probe, proxies)
+        name, means = best_reader(probe, proxies())
         print(f"{method} seed {seed}: read by {name} (proxy ROC-AUC "
               + ", ".join(f"{k} {v:.3f}" for k, v in means.items()) + ")")
         return name
