@@ -233,6 +233,7 @@ def load_checkpoint(path: str | os.PathLike, body: str | None = None, signature:
                               f"retrain, or score it with the version that wrote it")
     check_targets(state["config"], path, "its config")
     check_targets(state["builds"], path, "its builds")
+    check_targets(state.get("extra", {}), path, "its extra")  # a search's detector choice is built from there
     if body is not None and state["body"] != body:
         raise BodyMismatchError(
             f"checkpoint {path} was trained on body '{state['body']}', this run uses body '{body}'"

@@ -60,6 +60,15 @@ def test_a_target_that_is_not_a_network_env_or_detector_class_is_refused_before_
     assert not marker.exists()
 
 
+def test_a_target_in_a_searchs_recorded_detector_is_refused_alike(tmp_path):
+    marker = tmp_path / "ran"  # components.cli.checkpoint_method builds extra["detector"]
+    _saved(tmp_path, {"policy": SharedRandomSequence(3, 2)},
+           detector={"_target_": "subprocess.Popen", "args": f"touch {marker}"})
+    with pytest.raises(CheckpointError, match="its extra.detector names _target_ 'subprocess.Popen'"):
+        load_checkpoint(tmp_path / "checkpoint.pt")
+    assert not marker.exists()
+
+
 def test_a_detector_class_of_the_users_own_is_accepted(tmp_path):
     config = {"test": {"detector": {"_target_": "sklearn.ensemble.IsolationForest", "n_estimators": 5}}}
     _saved(tmp_path, {"policy": SharedRandomSequence(3, 2)}, config=config)
