@@ -193,8 +193,8 @@ def _pool_seeds(results: dict, methods: list[Method]) -> dict:
         entry = pooled.setdefault(m.name, {**r, "repeats": [], "unstable": [], "per_seed": []})
         entry["repeats"] += r["repeats"]
         entry["unstable"] += r["unstable"]
-        entry["per_seed"].append({"seed": m.seed, "roc_auc_mean": r["summary"]["roc_auc_mean"],
-                                  "ap_mean": r["summary"]["ap_mean"]})
+        entry["per_seed"].append({"seed": m.seed, **{f"{k}_mean": r["summary"][f"{k}_mean"]
+                                                     for k in ("roc_auc", "ap", "precision_at_n")}})
     for entry in pooled.values():
         if "per_seed" in entry:
             entry["summary"] = summarize(entry["repeats"])

@@ -5,7 +5,9 @@ Kinds: ``"response"`` the states the probe's T actions led to, s_1..s_T, flatten
 (s_t, a_t) pairs flattened (the paper's tau, as the authors' code scored it); ``"embedding"`` the
 encoder's output flattened (RQ4); ``"reward"`` the T rewards (InterSAD-R); ``"reward_deviation"``
 the T rewards less the system's own median reward over the probe (a probe that holds a system at
-one response level leaves a faked or miscalibrated step as the only deviation). "response" is "state"
+one response level leaves a faked or miscalibrated step as the only deviation); the steps a probe
+marks ``keys.BLANK`` (``intersad.probes.BlankPages``) are left out of that median and keep their
+reward, the deviation from the nothing they expect. "response" is "state"
 one step later: it drops s_0, on which no action has acted yet (it carries the reset spread and
 the noise), and adds s_T, the response to the last action, which "state" never sees.
 ``final_state=True`` appends s_T to "state" and "trajectory".
@@ -51,8 +53,7 @@ def features(
         parts = [out.get(embedding_key)]
     elif kind in ("reward", "reward_deviation"):
         reward = td.get((keys.NEXT, keys.REWARD)).reshape(N, -1)
-        # the lower median of an even count: an actual reward, so a page at the typical level deviates by 0
-        parts = [reward - reward.median(dim=1, keepdim=True).values if kind == "reward_deviation" else reward]
+        parts = [reward_deviation(reward, td.get(keys.BLANK, None)) if kind == "reward_deviation" else reward]
     elif kind == "response":
         parts = [td.get((keys.NEXT, keys.OBS))]
     else:
@@ -61,3 +62,15 @@ def features(
         if final_state:
             parts.append(td.get((keys.NEXT, keys.OBS))[:, -1])
     return torch.cat([p.reshape(N, -1) for p in parts], dim=-1).detach().cpu().double().numpy()
+
+
+def reward_deviation(reward: torch.Tensor, blank: torch.Tensor | None = None) -> torch.Tensor:
+    """``reward [N, T]`` less each row's lower median over its steps not ``blank`` (bool, reshapeable to
+    ``[N, T]``; None: none blank), which keep their reward: a blank step expects no response. The lower
+    median of an even count is an actual reward, so a step at the typical level deviates by 0; a row
+    whose every step is blank has the level 0."""
+    if blank is None:
+        return reward - reward.median(dim=1, keepdim=True).values
+    blank = blank.reshape(reward.shape)
+    level = torch.where(blank, torch.nan, reward).nanmedian(dim=1, keepdim=True).values.nan_to_num(0.0)
+    return torch.where(blank, reward, reward - level)

@@ -13,6 +13,7 @@ DONE = "done"
 TERMINATED = "terminated"
 TRUNCATED = "truncated"
 STEP_COUNT = "step_count"
+BLANK = "blank"  # bool, a step intersad.probes.BlankPages blanked: the response it expects is none
 
 SYSTEM = "system"
 SYSTEM_INDEX = (SYSTEM, "index")  # int64, position of the system in its fleet

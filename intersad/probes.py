@@ -94,7 +94,8 @@ class BlankPages(TensorDictModuleBase):
     fewer needs a page with clicks to take one from; the policy's pages between keep showing those.
     The policy is called on every step (a closed-loop policy reads what the blank pages did) and
     only its action on a blank step is overwritten. Reads ``keys.STEP_COUNT`` beside the policy's
-    inputs; writes what the policy writes.
+    inputs; writes what the policy writes and ``keys.BLANK``, which steps it blanked (so
+    ``features(kind="reward_deviation")`` measures a system's level on the other steps only).
     """
 
     def __init__(self, policy, every: int):
@@ -103,14 +104,14 @@ class BlankPages(TensorDictModuleBase):
             raise ValueError(f"BlankPages: every must be an int >= 1, got {every!r}")
         self.policy, self.every = policy, every
         self.in_keys = list(dict.fromkeys([*policy.in_keys, keys.STEP_COUNT]))
-        self.out_keys = list(policy.out_keys)
+        self.out_keys = list(dict.fromkeys([*policy.out_keys, keys.BLANK]))
 
     def forward(self, tensordict: TensorDictBase) -> TensorDictBase:
         tensordict = self.policy(tensordict)
         blank = is_blank(tensordict.get(keys.STEP_COUNT), self.every)  # [..., 1]
         action = tensordict.get(keys.ACTION)
         tensordict.set(keys.ACTION, torch.where(blank, torch.zeros_like(action), action))
-        return tensordict
+        return tensordict.set(keys.BLANK, blank)
 
 
 def is_blank(step, every: int):

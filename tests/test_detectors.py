@@ -170,6 +170,24 @@ def test_reward_deviation_is_each_reward_less_the_system_s_own_median():
     np.testing.assert_allclose(features(fleet_rollout(), "reward_deviation"), reward - median, rtol=1e-6)
 
 
+def test_reward_deviation_measures_the_level_off_the_blank_steps_which_keep_their_reward():
+    """With ``keys.BLANK`` (intersad.probes.BlankPages): the level is the other steps' median, and a
+    blank step deviates by its reward, from the nothing it expects (unmarked, by minus the level)."""
+    td = fleet_rollout()
+    blank = (torch.arange(T) == T - 1).expand(N, T).unsqueeze(-1)  # the last step
+    clicks = torch.where(blank, 0.0, 2.0 + torch.arange(N).view(N, 1, 1).float())  # level 2 + i off the blanks
+    clicks[3, T - 1] = 1  # a faked click up on the blank step
+    clicks[4, 0] -= 1  # a faked click fewer on another
+    td.set((keys.NEXT, keys.REWARD), clicks)
+    expected = np.zeros((N, T))
+    expected[3, T - 1], expected[4, 0] = 1, -1
+    assert (features(td, "reward_deviation")[:, T - 1] < 0).all()  # unmarked: the blank step reads below the level
+    td.set(keys.BLANK, blank)
+    np.testing.assert_array_equal(features(td, "reward_deviation"), expected)
+    td.set(keys.BLANK, torch.ones_like(blank))  # nothing but blanks: the level is 0
+    np.testing.assert_array_equal(features(td, "reward_deviation"), clicks[..., 0].numpy())
+
+
 # ---------------------------------------------------------------------- metrics
 def test_metrics_on_a_known_ranking():
     labels = np.array([0, 0, 1, 0, 1, 0])

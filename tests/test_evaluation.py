@@ -129,6 +129,7 @@ def test_trained_seeds_pool_into_one_row_and_tables_split_the_supplementary():
     for row, entry in zip(table["methods"]["T"]["per_seed"], pooled["per_seed"]):
         assert type(row["seed"]) is int and row["seed"] == entry["seed"]
         assert row["roc_auc_mean"] == pytest.approx(entry["roc_auc_mean"]) and type(row["roc_auc_mean"]) is float
+        assert set(row) == {"seed", "roc_auc_mean", "ap_mean", "precision_at_n_mean"}
     assert table["methods"]["plain"]["unstable"] == 0 and "per_seed" not in table["methods"]["plain"]
 
 

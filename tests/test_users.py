@@ -239,6 +239,7 @@ def test_blank_pages_draw_no_click_so_a_faked_click_up_on_one_shows_without_nois
     inflaters = anomalous & (fakes.sign > 0)
     faked_blank = fakes._faked[:, blank].any(1)
     assert torch.equal(clicks.sum(1) > 0, inflaters & faked_blank)
+    assert torch.equal(td[keys.BLANK][..., 0], blank.expand(n, -1))  # for features(kind="reward_deviation")
     with pytest.raises(ValueError, match="every must be an int >= 1, got 0"):
         BlankPages(policy, 0)
 
