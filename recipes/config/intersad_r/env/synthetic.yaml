@@ -13,7 +13,8 @@ env:
   anomaly_strengths: [0.005, 0.01, 0.015]
 test:
   feature: reward_deviation  # each page's clicks less the user's median over the pages not blank (a blank
-                     # page keeps its clicks): one faked click is the only deviation (docs/results.md, Deviation)
+                     # page keeps its clicks): a faked click is the only deviation (docs/results.md,
+                     # The deviation off the blank pages)
   blank_every: 2     # every 2nd page shows nothing these users want (action 0): a faked click up shows there
                      # without noise (docs/results.md, Blank pages)
   gains: [0.3, 0.35, 0.4, 0.45, 0.5, 0.55, 0.6, 0.65, 0.7, 0.75, 0.8, 0.85, 0.9, 0.95, 1.0]
