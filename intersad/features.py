@@ -69,8 +69,6 @@ def reward_deviation(reward: torch.Tensor, blank: torch.Tensor | None = None) ->
     ``[N, T]``; None: none blank), which keep their reward: a blank step expects no response. The lower
     median of an even count is an actual reward, so a step at the typical level deviates by 0; a row
     whose every step is blank has the level 0."""
-    if blank is None:
-        return reward - reward.median(dim=1, keepdim=True).values
-    blank = blank.reshape(reward.shape)
+    blank = torch.zeros_like(reward, dtype=torch.bool) if blank is None else blank.reshape(reward.shape)
     level = torch.where(blank, torch.nan, reward).nanmedian(dim=1, keepdim=True).values.nan_to_num(0.0)
     return torch.where(blank, reward, reward - level)
