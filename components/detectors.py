@@ -1,18 +1,18 @@
 """The shipped detectors: scikit-learn's outlier detectors under the PyOD contract (``intersad/detectors.py``).
 
 Each takes its estimator's arguments plus ``contamination`` (the share of systems ``labels_`` and
-``predict`` flag). ``DeepSVDD`` wraps PyOD's (``pip install -e ".[pyod]"``), which needs the
-feature count at construction: it is built at ``fit``. Other PyOD detectors need no wrapper; the
-short names of all of them are in ``components/registry.py``. ``BatchIForest`` is the same
-isolation forest grown in vectorised numpy, all trees at once: the sensitivity proxy's stand-in
-for ``IForest`` (``proxy.surrogates``), fitted hundreds of times a search.
-"""
+``predict`` flag; ``KNN``'s neighbour count too, by default). ``DeepSVDD`` wraps PyOD's (``pip
+install -e ".[pyod]"``), which needs the feature count at construction: it is built at ``fit``.
+Other PyOD detectors need no wrapper; the short names of all of them are in
+``components/registry.py``. ``BatchIForest`` is the same isolation forest grown in vectorised
+numpy, all trees at once: the sensitivity proxy's stand-in for ``IForest`` (``proxy.surrogates``),
+fitted hundreds of times a search."""
 
 from __future__ import annotations
 
 import numpy as np
 from sklearn.ensemble import IsolationForest
-from sklearn.neighbors import LocalOutlierFactor
+from sklearn.neighbors import LocalOutlierFactor, NearestNeighbors
 from sklearn.pipeline import make_pipeline
 from sklearn.preprocessing import StandardScaler
 from sklearn.svm import OneClassSVM
@@ -177,6 +177,41 @@ class OCSVM(SklearnDetector):
     def make_estimator(self):
         svm = OneClassSVM(kernel=self.kernel, nu=self.nu, gamma=self.gamma)
         return make_pipeline(StandardScaler(), svm) if self.standardize else svm
+
+
+class KNN(Detector):
+    """k-nearest-neighbour distance (Angiulli & Pizzuti, PKDD 2002): each system's mean Euclidean
+    distance to its ``n_neighbors`` nearest others, on standardised features.
+
+    ``n_neighbors="auto"`` takes ``ceil(contamination * N)`` of a fleet of N: at least as many
+    neighbours as the fleet holds defective systems. A defect every defective system shares makes
+    them respond alike, so they cluster; with fewer neighbours than the cluster holds they are one
+    another's and read as dense, i.e. normal (cheetah's searched probes, 1000 systems, 100
+    defective, thick defect: ROC-AUC .86 with k = 1, .98 with 10, .995 with 100; docs/results.md).
+    """
+
+    def __init__(self, n_neighbors="auto", standardize: bool = True, n_jobs=None, contamination: float = 0.1):
+        self.n_neighbors = n_neighbors
+        self.standardize = standardize
+        self.n_jobs = n_jobs
+        self.contamination = contamination
+
+    def _fit_scores(self, X):
+        n = len(X)
+        k = int(np.ceil(self.contamination * n)) if self.n_neighbors == "auto" else self.n_neighbors
+        if isinstance(k, bool) or not isinstance(k, (int, np.integer)) or not 1 <= k < n:
+            raise ValueError(f"KNN: n_neighbors={self.n_neighbors!r} must be 'auto' or an integer in [1, {n - 1}] "
+                             f"for {n} systems")
+        self.scaler_ = StandardScaler().fit(X) if self.standardize else None
+        self.k_ = int(k)
+        self.neighbors_ = NearestNeighbors(n_neighbors=self.k_, n_jobs=self.n_jobs).fit(self._scaled(X))
+        return self.neighbors_.kneighbors()[0].mean(1)  # no query: each row's neighbours leave out itself
+
+    def _score(self, X):
+        return self.neighbors_.kneighbors(self._scaled(X))[0].mean(1)
+
+    def _scaled(self, X):
+        return X if self.scaler_ is None else self.scaler_.transform(X)
 
 
 class DeepSVDD(Detector):

@@ -60,15 +60,15 @@ DEFECTS: dict[str, Defect] = {**{d.name: d for d in defects.THICK},
 
 #: name -> a class, or "module:Class" for an optional package's (imported when used)
 DETECTORS: dict[str, type | str] = {
-    "iforest": detectors.IForest, "lof": detectors.LOF, "ocsvm": detectors.OCSVM,
+    "iforest": detectors.IForest, "lof": detectors.LOF, "ocsvm": detectors.OCSVM, "knn": detectors.KNN,
     "batch_iforest": detectors.BatchIForest,  # the sensitivity proxy's stand-in for iforest (proxy.surrogates)
     # PyOD, with pip install -e ".[pyod]"
     "ecod": "pyod.models.ecod:ECOD", "copod": "pyod.models.copod:COPOD", "hbos": "pyod.models.hbos:HBOS",
-    "knn": "pyod.models.knn:KNN", "pca": "pyod.models.pca:PCA", "deepsvdd": detectors.DeepSVDD,
+    "pyod_knn": "pyod.models.knn:KNN", "pca": "pyod.models.pca:PCA", "deepsvdd": detectors.DeepSVDD,
 }
 #: how a detector's rows are named in the tables ("RS-iForest"); a detector not listed: its class name
 DETECTOR_LABELS = {"iforest": "iForest", "lof": "LOF", "ocsvm": "OCSVM", "ecod": "ECOD", "copod": "COPOD",
-                   "hbos": "HBOS", "knn": "KNN", "pca": "PCA", "deepsvdd": "DeepSVDD",
+                   "hbos": "HBOS", "knn": "kNN", "pyod_knn": "PyOD-KNN", "pca": "PCA", "deepsvdd": "DeepSVDD",
                    "batch_iforest": "BatchIForest"}
 #: sequence models of encoders and decoders
 ENCODERS: dict[str, type] = {"lstm": encoders.LSTMSeq, "gru": encoders.GRUSeq, "mlp": encoders.MLPSeq,

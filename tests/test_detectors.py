@@ -10,7 +10,7 @@ from sklearn.neighbors import LocalOutlierFactor
 from tensordict import TensorDict
 
 from components import registry
-from components.detectors import LOF, OCSVM, BatchIForest, IForest
+from components.detectors import KNN, LOF, OCSVM, BatchIForest, IForest
 from components.encoders import LSTMSeq, make_encoder
 from components.registry import DETECTORS, build
 from intersad import keys
@@ -26,7 +26,7 @@ def planted(n=60, dim=5, seed=0):
     return X
 
 
-SHIPPED = ("iforest", "lof", "ocsvm", "batch_iforest")  # the rest of DETECTORS is PyOD's (the [pyod] extra)
+SHIPPED = ("iforest", "lof", "ocsvm", "knn", "batch_iforest")  # the rest of DETECTORS is PyOD's (the [pyod] extra)
 
 
 @pytest.mark.parametrize("name", sorted(DETECTORS))
@@ -266,6 +266,33 @@ def test_batch_iforest_refuses_bad_arguments_naming_them():
         BatchIForest(n_estimators=0).fit(planted())
     with pytest.raises(ValueError, match="max_samples=1"):
         BatchIForest(max_samples=1).fit(planted())
+
+
+def test_knn_scores_are_the_mean_distance_to_the_k_nearest_others_on_standardised_features():
+    X = planted(n=50, dim=3) * np.array([1.0, 10.0, 0.1])
+    detector = KNN(n_neighbors=4).fit(X)
+    Z = (X - X.mean(0)) / X.std(0)
+    distances = np.linalg.norm(Z[:, None] - Z[None], axis=-1)
+    np.fill_diagonal(distances, np.inf)  # a system is not its own neighbour
+    np.testing.assert_allclose(detector.decision_scores_, np.sort(distances, 1)[:, :4].mean(1))
+    assert KNN(contamination=0.05).fit(X).k_ == 3  # "auto": ceil(0.05 * 50)
+
+
+def test_knn_auto_reaches_past_a_cluster_of_like_defects():
+    """60 systems sharing one defect cluster far from 940 normal ones: with fewer neighbours than
+    the cluster holds, its members are one another's neighbours and read as normal."""
+    rng = np.random.default_rng(0)
+    X = rng.normal(size=(1000, 4))
+    X[:60] = 4.0 + 0.2 * rng.normal(size=(60, 4))
+    y = np.arange(1000) < 60
+    assert roc_auc(y, KNN(n_neighbors=5).fit(X).decision_scores_) < 0.1
+    assert roc_auc(y, KNN().fit(X).decision_scores_) > 0.99  # k = 100 > 60
+
+
+@pytest.mark.parametrize("k", [0, 50, 2.5, "five", True])
+def test_knn_refuses_a_neighbour_count_it_cannot_take_naming_it(k):
+    with pytest.raises(ValueError, match=rf"KNN: n_neighbors={k!r} must be 'auto' or an integer in \[1, 49\]"):
+        KNN(n_neighbors=k).fit(planted(n=50))
 
 
 def test_roc_auc_by_midranks_is_scikit_learns():

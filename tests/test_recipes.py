@@ -27,7 +27,7 @@ from intersad.training import TrainSchedule, train
 from tests.scripts import run_command
 
 ROOT = Path(__file__).resolve().parents[1]
-T_METHODS = {"InterSAD-T", "RS-selected", "RS-iForest", "RS-LOF", "RS-OCSVM", "DDPG-iForest",
+T_METHODS = {"InterSAD-T", "RS-selected", "RS-iForest", "RS-LOF", "RS-OCSVM", "RS-kNN", "DDPG-iForest",
              "InterSAD-T (paper loop)", "InterSAD-T (paper loop, proxy-selected)", "InterSAD-T w/o SEN",
              "InterSAD-T w/o ERM"}
 R_METHODS = {"InterSAD-R", "RR-iForest", "RR-LOF", "RR-OCSVM", "RRA", "InterSAD-R w/o SEN"}
@@ -315,7 +315,7 @@ def test_test_defects_give_one_table_each(tmp_path):
     assert results["diagnosis"]["summary"]["defects"] == 2
     assert runs[0]["methods"]["RS-iForest"] != runs[1]["methods"]["RS-iForest"]  # other defects, other tables
     for r in runs:
-        check_summary(r["methods"], {"InterSAD-T", "RS-selected", "RS-iForest", "RS-LOF", "RS-OCSVM"})
+        check_summary(r["methods"], {"InterSAD-T", "RS-selected", "RS-iForest", "RS-LOF", "RS-OCSVM", "RS-kNN"})
 
 
 @pytest.mark.slow

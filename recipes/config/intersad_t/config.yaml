@@ -62,9 +62,9 @@ proxy:               # the search's label-free objective (intersad/sensitivity.p
   part_systems: 32     # its paired nominal systems, and systems per part
   part_tail: 1.0       # its score: the mean over this share of the parts, the worst revealed (1: every part)
   detectors: [iforest]  # InterSAD-T's detector: the one of these that reads its probe best on the proxy
-  readers: [iforest, ocsvm]  # InterSAD-T's detector, chosen after the search: the one of these the proxy and
-                       # its validators see read the probe found best (null: proxy.detectors' choice, made
-                       # with the search); on cheetah, walker, hopper as good or better (docs/results.md)
+  readers: [iforest, ocsvm, knn]  # InterSAD-T's detector, chosen after the search: the one of these the proxy
+                       # and its validators see read the probe found best (null: proxy.detectors' choice, made
+                       # with the search); cheetah's, walker's and hopper's choose knn (docs/results.md)
   seed_offset: 100000  # proxy seed = seed_offset + training seed (apart from training and test fleets)
   validation: 2        # fresh proxies the finalists are re-scored on (proxy seed + 1000000 v, v = 1, 2...)
   surrogates: {iforest: batch_iforest}  # the detector fitted on the proxy in place of each of proxy.detectors:
@@ -113,7 +113,7 @@ diagnosis:             # what is wrong with the systems InterSAD-T flags (inters
 
 baselines:
   random: true         # RS-<detector> for each of baselines.detectors (shared and per-system random probing), RS-selected
-  detectors: [iforest, lof, ocsvm]  # the random-probing baselines' detectors
+  detectors: [iforest, lof, ocsvm, knn]  # the random-probing baselines' detectors
   paper_loop: true     # InterSAD-T (paper loop): the paper's SEN training, and its ablations
   proxy_selected: true  # InterSAD-T (paper loop, proxy-selected): the same training's snapshot (train.select_every)
                        # that scores best on the search's sensitivity proxy, a row of its own
